@@ -1,0 +1,301 @@
+"""The cost: trajectory -> inverse dynamics -> power -> quadrature, plus the constraints of SPEC §4.
+
+`Evaluator` is built once (model, task, numerics) and offers two kinds of function:
+- pure JAX functions of coefficient arrays (`joint_states`, `torques`, `report`, `energy`), which
+  broadcast over any leading batch shape and work under `jit`, `vmap` and `grad`;
+- host-side batch entry points (`evaluate`, `energy_and_grad`) that validate their input, run in
+  memory-bounded chunks under `jit`, and return numpy arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from . import params, trajectory
+from .dynamics import BACKENDS, torque_fn
+from .params import ArmParams
+
+DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
+ENERGY_MEASURES = ("abs", "positive")
+PRECISIONS = ("highest", "high", "default")
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """A point-to-point move: start and end angles (deg, (7,)), duration t_f (s), time samples."""
+
+    start_deg: tuple[float, ...] = params.START_DEG
+    end_deg: tuple[float, ...] = params.END_DEG
+    t_final_s: float = params.T_FINAL_S
+    n_samples: int = params.N_SAMPLES
+
+    def __post_init__(self) -> None:
+        for name in ("start_deg", "end_deg"):
+            values = tuple(float(v) for v in getattr(self, name))
+            if len(values) != params.N_JOINTS or not all(map(math.isfinite, values)):
+                raise ValueError(f"Task.{name} needs {params.N_JOINTS} finite angles, got {values}")
+            for joint, v, (lo, hi) in zip(params.JOINT_NAMES, values, params.JOINT_RANGE_DEG):
+                if not lo <= v <= hi:
+                    raise ValueError(
+                        f"Task.{name}: joint {joint} at {v} deg is outside its range [{lo}, {hi}] deg"
+                    )
+            object.__setattr__(self, name, values)
+        if not (math.isfinite(self.t_final_s) and self.t_final_s > 0):
+            raise ValueError(f"Task.t_final_s must be a positive number of seconds, got {self.t_final_s}")
+        if int(self.n_samples) != self.n_samples or self.n_samples < 2:
+            raise ValueError(f"Task.n_samples must be an integer >= 2, got {self.n_samples}")
+
+    def times(self) -> np.ndarray:
+        """Uniform time grid (n_samples,) in s from 0 to t_f."""
+        return np.linspace(0.0, self.t_final_s, self.n_samples)
+
+
+class EnergyReport(NamedTuple):
+    """Per-candidate energy and constraint report; leading shape (...) of the coefficients."""
+
+    energy_J: Array  # (...)
+    energy_per_joint_J: Array  # (..., 7)
+    peak_abs_torque_Nm: Array  # (..., 7)
+    peak_abs_velocity_rad_s: Array  # (..., 7)
+    arrival_error_deg: Array  # (..., 7)
+    torque_limit_ok: Array  # (...) bool
+    velocity_limit_ok: Array  # (...) bool
+    arrival_ok: Array  # (...) bool
+
+
+def trapezoid(y: Array, dt: float) -> Array:
+    """Trapezoidal rule on a uniform grid along axis -2 of (..., T, 7)."""
+    return dt * (jnp.sum(y, axis=-2) - 0.5 * (y[..., 0, :] + y[..., -1, :]))
+
+
+def default_chunk_size(backend: str) -> int:
+    """Candidates per chunk: bounded memory at any batch size (per-sample MJX data is large)."""
+    on_gpu = jax.default_backend() != "cpu"
+    return {"mjx": 1024 if on_gpu else 32, "lagrange": 1024 if on_gpu else 32}[backend]
+
+
+def cpu_compiler_options() -> dict[str, str] | None:
+    """XLA options that make MJX fast on XLA:CPU (SPEC §7), or None on other backends.
+
+    XLA:CPU's fusion pass makes MJX's small-matrix kinematics about 500x slower than without it;
+    disabling it per compiled function (not through XLA_FLAGS) leaves a GPU and the user's own code alone.
+    """
+    return {"xla_disable_hlo_passes": "fusion"} if jax.default_backend() == "cpu" else None
+
+
+class Evaluator:
+    """Energy and constraints of S-curve trajectories for one model, task and numerics setting.
+
+    backend: 'mjx' (reference) or 'lagrange'; dtype: 'float32' or 'float64' (needs jax_enable_x64);
+    precision: matmul precision ('highest' by default: TF32 would make float32 wrong at 1e-2 on GPU);
+    energy_measure: 'abs' (sum |tau qd|, the study's) or 'positive' (positive work only);
+    chunk_size: candidates per compiled chunk in `evaluate`/`energy_and_grad` (None: per device).
+    """
+
+    def __init__(
+        self,
+        task: Task | None = None,
+        arm: ArmParams | None = None,
+        *,
+        backend: str = "mjx",
+        dtype: str = "float32",
+        precision: str = "highest",
+        energy_measure: str = "abs",
+        chunk_size: int | None = None,
+    ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+        if dtype not in DTYPES:
+            raise ValueError(f"unknown dtype {dtype!r}; expected one of {tuple(DTYPES)}")
+        if dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError(
+                "dtype='float64' needs 64-bit JAX: call jax.config.update('jax_enable_x64', True) "
+                "before any JAX work (the CLI's --x64 does this)"
+            )
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
+        if energy_measure not in ENERGY_MEASURES:
+            raise ValueError(
+                f"unknown energy measure {energy_measure!r}; expected one of {ENERGY_MEASURES}"
+            )
+        if chunk_size is not None and (int(chunk_size) != chunk_size or chunk_size < 1):
+            raise ValueError(f"chunk_size must be a positive integer, got {chunk_size}")
+        self.task = task or Task()
+        self.arm = arm or ArmParams()
+        self.backend = backend
+        self.dtype = dtype
+        self.precision = precision
+        self.energy_measure = energy_measure
+        self.chunk_size = int(chunk_size or default_chunk_size(backend))
+        self._jdtype = DTYPES[dtype]
+        self._torque = torque_fn(backend, self.arm, self._jdtype)
+        self._t = jnp.asarray(self.task.times(), self._jdtype)
+        self._dt = self.task.t_final_s / (self.task.n_samples - 1)
+        self._start = jnp.asarray(self.task.start_deg, self._jdtype)
+        self._end = jnp.asarray(self.task.end_deg, self._jdtype)
+        self._torque_limit = jnp.asarray(params.TORQUE_LIMIT_NM, self._jdtype)
+        self._velocity_limit = jnp.asarray(params.VELOCITY_LIMIT_RAD_S, self._jdtype)
+        self._jit_cache: dict[str, Callable] = {}
+
+    def __repr__(self) -> str:
+        return (
+            f"Evaluator(backend={self.backend!r}, dtype={self.dtype!r}, t_f={self.task.t_final_s} s, "
+            f"n_samples={self.task.n_samples}, spring_stiffness={self.arm.spring_stiffness} N/m)"
+        )
+
+    # ---- pure JAX functions ------------------------------------------------------------------
+
+    def _cast(self, B: Array, C: Array) -> tuple[Array, Array]:
+        B, C = jnp.asarray(B, self._jdtype), jnp.asarray(C, self._jdtype)
+        if B.shape[-1:] != (params.N_JOINTS,) or C.shape[-1:] != (params.N_JOINTS,):
+            raise ValueError(f"B and C need a last axis of 7, got shapes {B.shape} and {C.shape}")
+        return B, C
+
+    def joint_states(self, B: Array, C: Array) -> tuple[Array, Array, Array]:
+        """q (rad), qd (rad/s), qdd (rad/s^2) on the task's time grid, each (..., T, 7)."""
+        B, C = self._cast(B, C)
+        return trajectory.joint_states(B, C, self._t, self._start, self._end)
+
+    def torques(self, B: Array, C: Array) -> Array:
+        """Inverse-dynamics joint torques (N m) on the time grid, (..., T, 7)."""
+        with jax.default_matmul_precision(self.precision):
+            return self._torque(*self.joint_states(B, C))
+
+    def report(self, B: Array, C: Array) -> EnergyReport:
+        """Energy, per-joint energy, peaks, arrival errors and constraint flags (pure, any shape)."""
+        B, C = self._cast(B, C)
+        with jax.default_matmul_precision(self.precision):
+            q, qd, qdd = trajectory.joint_states(B, C, self._t, self._start, self._end)
+            tau = self._torque(q, qd, qdd)
+        power = tau * qd
+        power = jnp.abs(power) if self.energy_measure == "abs" else jnp.maximum(power, 0.0)
+        per_joint = trapezoid(power, self._dt)
+        peak_tau = jnp.max(jnp.abs(tau), axis=-2)
+        peak_qd = jnp.max(jnp.abs(qd), axis=-2)
+        arrival = trajectory.arrival_error_deg(B, C, self.task.t_final_s, self._start, self._end)
+        return EnergyReport(
+            energy_J=jnp.sum(per_joint, axis=-1),
+            energy_per_joint_J=per_joint,
+            peak_abs_torque_Nm=peak_tau,
+            peak_abs_velocity_rad_s=peak_qd,
+            arrival_error_deg=arrival,
+            torque_limit_ok=jnp.all(peak_tau <= self._torque_limit, axis=-1),
+            velocity_limit_ok=jnp.all(peak_qd <= self._velocity_limit, axis=-1),
+            arrival_ok=jnp.all(arrival <= params.ARRIVAL_TOLERANCE_DEG, axis=-1),
+        )
+
+    def energy(self, B: Array, C: Array) -> Array:
+        """Total energy (J), (...)."""
+        return self.report(B, C).energy_J
+
+    # ---- host-side batch entry points --------------------------------------------------------
+
+    def evaluate(self, B, C) -> EnergyReport:
+        """`report` for any number of candidates, in memory-bounded jitted chunks; numpy out."""
+        B, C, batch_shape = self._validated(B, C)
+        out = self._chunked("report", lambda b, c: self.report(b, c), B, C)
+        return EnergyReport(*(x.reshape(batch_shape + x.shape[1:]) for x in out))
+
+    def energy_and_grad(self, B, C) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Energy (J) and its exact gradients dE/dB, dE/dC (reverse mode), chunk by chunk.
+
+        Each chunk's gradient is complete before the next starts, so memory is bounded.
+        Returns energy (...), dE/dB (..., 7), dE/dC (..., 7).
+        """
+        B, C, batch_shape = self._validated(B, C)
+        single = jax.value_and_grad(lambda b, c: self.energy(b, c), argnums=(0, 1))
+
+        def chunk(b, c):
+            e, (gb, gc) = jax.vmap(single)(b, c)
+            return e, gb, gc
+
+        out = self._chunked("energy_and_grad", chunk, B, C)
+        return tuple(x.reshape(batch_shape + x.shape[1:]) for x in out)
+
+    def trajectory(self, B, C) -> dict[str, np.ndarray]:
+        """Time grid and q, qd, qdd, tau of candidates (..., 7) as numpy: t (T,), others (..., T, 7)."""
+        B, C, batch_shape = self._validated(B, C)
+        if "trajectory" not in self._jit_cache:
+            fn = lambda b, c: (*self.joint_states(b, c), self.torques(b, c))  # noqa: E731
+            self._jit_cache["trajectory"] = jax.jit(fn, compiler_options=cpu_compiler_options())
+        with jax.default_matmul_precision(self.precision):
+            out = self._jit_cache["trajectory"](
+                jnp.asarray(B, self._jdtype), jnp.asarray(C, self._jdtype)
+            )
+        names = ("q_rad", "qd_rad_s", "qdd_rad_s2", "tau_Nm")
+        shaped = {k: np.asarray(v).reshape(batch_shape + v.shape[1:]) for k, v in zip(names, out)}
+        return {"t_s": self.task.times(), **shaped}
+
+    def _validated(self, B, C) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+        B, C = validate_coefficients(B, C)
+        return B.reshape(-1, params.N_JOINTS), C.reshape(-1, params.N_JOINTS), B.shape[:-1]
+
+    def _chunked(self, name: str, fn: Callable, B: np.ndarray, C: np.ndarray):
+        """Apply fn(b, c) (chunk, 7) -> pytree of (chunk, ...) over all rows with lax.map."""
+        n = B.shape[0]
+        size = min(self.chunk_size, n)
+        n_chunks = -(-n // size)
+        pad = n_chunks * size - n
+        if pad:  # repeat the last row: padding with valid coefficients keeps every lane finite
+            B = np.concatenate([B, np.repeat(B[-1:], pad, axis=0)])
+            C = np.concatenate([C, np.repeat(C[-1:], pad, axis=0)])
+        B = B.reshape(n_chunks, size, params.N_JOINTS)
+        C = C.reshape(n_chunks, size, params.N_JOINTS)
+        if name not in self._jit_cache:
+            mapped = lambda b, c: jax.lax.map(lambda bc: fn(*bc), (b, c))  # noqa: E731
+            self._jit_cache[name] = jax.jit(mapped, compiler_options=cpu_compiler_options())
+        with jax.default_matmul_precision(self.precision):
+            out = self._jit_cache[name](jnp.asarray(B, self._jdtype), jnp.asarray(C, self._jdtype))
+        return [np.asarray(x).reshape((n_chunks * size,) + x.shape[2:])[:n] for x in out]
+
+
+def validate_coefficients(B, C) -> tuple[np.ndarray, np.ndarray]:
+    """Check coefficient arrays before a batch evaluation; returns float64 numpy (..., 7) arrays.
+
+    Raises ValueError for a wrong shape, NaN/inf, B <= 0 or C < 2 (for C < 2 the acceleration
+    B C (C-1) t^(C-2) is unbounded at t = 0). Coefficients outside the study's box of Eqs. 11-15 are
+    allowed but flagged with a warning.
+    """
+    B = np.asarray(B, dtype=np.float64)
+    C = np.asarray(C, dtype=np.float64)
+    for name, x in (("B", B), ("C", C)):
+        if x.ndim == 0 or x.shape[-1] != params.N_JOINTS:
+            raise ValueError(f"{name} must have shape (..., 7), one value per joint; got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} contains NaN or inf at indices {np.argwhere(~np.isfinite(x))[:5].tolist()}")
+    if B.shape != C.shape:
+        raise ValueError(f"B and C must have the same shape, got {B.shape} and {C.shape}")
+    if np.any(B <= 0):
+        raise ValueError(f"B must be > 0 (the S-curve never leaves its start otherwise); min B = {B.min()}")
+    if np.any(C < 2):
+        raise ValueError(
+            f"C must be >= 2: the acceleration ~ t^(C-2) is unbounded at t = 0 otherwise; min C = {C.min()}"
+        )
+    violations = bounds_violations(B, C)
+    if violations:
+        warnings.warn(
+            "coefficients outside the study's bounds (Eqs. 11-15): " + "; ".join(violations),
+            stacklevel=3,
+        )
+    return B, C
+
+
+def bounds_violations(B, C) -> list[str]:
+    """Which coefficients lie outside the study's box of Eqs. 11-15, e.g. ['B of s0, w2']."""
+    out = []
+    boxes = (("B", B, params.B_MIN, params.B_MAX), ("C", C, params.C_MIN, params.C_MAX))
+    for name, x, lo, hi in boxes:
+        bad = (np.asarray(x) < np.array(lo)) | (np.asarray(x) > np.array(hi))
+        if bad.any():
+            joints = [params.JOINT_NAMES[j] for j in sorted(set(np.nonzero(bad)[-1]))]
+            out.append(f"{name} of {', '.join(joints)}")
+    return out
