@@ -32,7 +32,10 @@ def calibrate_spring_stiffness(
     """
     arm = arm or ArmParams()
     B, C = (np.array(v) for v in params.COEFFICIENT_SETS["nominal"])
-    evs = [Evaluator(task, arm.replace(spring_stiffness=k), backend=backend, dtype=dtype) for k in (0.0, 1.0)]
+    evs = [
+        Evaluator(task, arm.replace(spring_stiffness=k), backend=backend, dtype=dtype)
+        for k in (0.0, 1.0)
+    ]
     traj0, traj1 = (ev.trajectory(B, C) for ev in evs)
     tau0, dtau = traj0["tau_Nm"], traj1["tau_Nm"] - traj0["tau_Nm"]
     qd, dt = traj0["qd_rad_s"], evs[0]._dt
@@ -49,7 +52,10 @@ def calibrate_spring_stiffness(
             f"E_nominal(k) never reaches {target_energy_J} J for k in [0, {k_max_N_m}] N/m "
             f"(min {residual.min() + target_energy_J:.4f} J)"
         )
-    roots = [brentq(lambda k: energy(k) - target_energy_J, grid[i], grid[i + 1], xtol=1e-12, rtol=1e-15) for i in brackets]
+    roots = [
+        brentq(lambda k: energy(k) - target_energy_J, grid[i], grid[i + 1], xtol=1e-12, rtol=1e-15)
+        for i in brackets
+    ]
     k = roots[0]
     check = Evaluator(task, arm.replace(spring_stiffness=k), backend=backend, dtype=dtype)
     e_check = float(check.evaluate(B, C).energy_J)

@@ -51,7 +51,9 @@ def mjx_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
 
     def torque(q: Array, qd: Array, qdd: Array) -> Array:
         d = d0.replace(qpos=q, qvel=qd, qacc=qdd)
-        return mjx.inverse(mx, d).qfrc_inverse
+        return mjx.inverse(mx, d).qfrc_inverse.astype(
+            dtype
+        )  # MJX makes some zeros in float64 under x64
 
     return jnp.vectorize(torque, signature="(n),(n),(n)->(n)")
 
@@ -113,7 +115,7 @@ def lagrange_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
         return gravity + 0.5 * arm.spring_stiffness * jnp.sum((site_a - site_b) ** 2)
 
     def torque(q: Array, qd: Array, qdd: Array) -> Array:
-        momentum = lambda q_: mass_matrix(q_) @ qd  # noqa: E731  dL/dqd = D(q) qd
+        momentum = lambda q_: mass_matrix(q_) @ qd
         d_momentum_dt = jax.jvp(momentum, (q,), (qd,))[1]  # dD/dt qd
         dk_dq = jax.grad(lambda q_: 0.5 * qd @ mass_matrix(q_) @ qd)(q)
         phi = jax.grad(potential)(q)

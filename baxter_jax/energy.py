@@ -50,7 +50,9 @@ class Task:
                     )
             object.__setattr__(self, name, values)
         if not (math.isfinite(self.t_final_s) and self.t_final_s > 0):
-            raise ValueError(f"Task.t_final_s must be a positive number of seconds, got {self.t_final_s}")
+            raise ValueError(
+                f"Task.t_final_s must be a positive number of seconds, got {self.t_final_s}"
+            )
         if int(self.n_samples) != self.n_samples or self.n_samples < 2:
             raise ValueError(f"Task.n_samples must be an integer >= 2, got {self.n_samples}")
 
@@ -77,10 +79,16 @@ def trapezoid(y: Array, dt: float) -> Array:
     return dt * (jnp.sum(y, axis=-2) - 0.5 * (y[..., 0, :] + y[..., -1, :]))
 
 
-def default_chunk_size(backend: str) -> int:
-    """Candidates per chunk: bounded memory at any batch size (per-sample MJX data is large)."""
-    on_gpu = jax.default_backend() != "cpu"
-    return {"mjx": 1024 if on_gpu else 32, "lagrange": 1024 if on_gpu else 32}[backend]
+def default_chunk_size(gradient: bool = False) -> int:
+    """Candidates per compiled chunk: bounded memory at any batch size.
+
+    Measured on one H100 (float32, MJX, 1201 samples): energy chunks of 1024 / 8192 peak at
+    2.3 / 18.7 GB for 3.7e4 / 4.2e4 trajectories/s; reverse-mode gradient chunks of 1024 peak at
+    10.5 GB and 8192 ran out of memory (63 GB asked). On the CPU small chunks cost nothing.
+    """
+    if jax.default_backend() == "cpu":
+        return 32
+    return 1024 if gradient else 4096
 
 
 def cpu_compiler_options() -> dict[str, str] | None:
@@ -98,7 +106,8 @@ class Evaluator:
     backend: 'mjx' (reference) or 'lagrange'; dtype: 'float32' or 'float64' (needs jax_enable_x64);
     precision: matmul precision ('highest' by default: TF32 would make float32 wrong at 1e-2 on GPU);
     energy_measure: 'abs' (sum |tau qd|, the study's) or 'positive' (positive work only);
-    chunk_size: candidates per compiled chunk in `evaluate`/`energy_and_grad` (None: per device).
+    chunk_size, grad_chunk_size: candidates per compiled chunk in `evaluate` and in `energy_and_grad`
+    (None: `default_chunk_size` of the device).
     """
 
     def __init__(
@@ -111,6 +120,7 @@ class Evaluator:
         precision: str = "highest",
         energy_measure: str = "abs",
         chunk_size: int | None = None,
+        grad_chunk_size: int | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -127,15 +137,17 @@ class Evaluator:
             raise ValueError(
                 f"unknown energy measure {energy_measure!r}; expected one of {ENERGY_MEASURES}"
             )
-        if chunk_size is not None and (int(chunk_size) != chunk_size or chunk_size < 1):
-            raise ValueError(f"chunk_size must be a positive integer, got {chunk_size}")
+        for name, value in (("chunk_size", chunk_size), ("grad_chunk_size", grad_chunk_size)):
+            if value is not None and (int(value) != value or value < 1):
+                raise ValueError(f"{name} must be a positive integer, got {value}")
         self.task = task or Task()
         self.arm = arm or ArmParams()
         self.backend = backend
         self.dtype = dtype
         self.precision = precision
         self.energy_measure = energy_measure
-        self.chunk_size = int(chunk_size or default_chunk_size(backend))
+        self.chunk_size = int(chunk_size or default_chunk_size())
+        self.grad_chunk_size = int(grad_chunk_size or default_chunk_size(gradient=True))
         self._jdtype = DTYPES[dtype]
         self._torque = torque_fn(backend, self.arm, self._jdtype)
         self._t = jnp.asarray(self.task.times(), self._jdtype)
@@ -202,7 +214,7 @@ class Evaluator:
     def evaluate(self, B, C) -> EnergyReport:
         """`report` for any number of candidates, in memory-bounded jitted chunks; numpy out."""
         B, C, batch_shape = self._validated(B, C)
-        out = self._chunked("report", lambda b, c: self.report(b, c), B, C)
+        out = self._chunked("report", lambda b, c: self.report(b, c), B, C, self.chunk_size)
         return EnergyReport(*(x.reshape(batch_shape + x.shape[1:]) for x in out))
 
     def energy_and_grad(self, B, C) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -218,14 +230,14 @@ class Evaluator:
             e, (gb, gc) = jax.vmap(single)(b, c)
             return e, gb, gc
 
-        out = self._chunked("energy_and_grad", chunk, B, C)
+        out = self._chunked("energy_and_grad", chunk, B, C, self.grad_chunk_size)
         return tuple(x.reshape(batch_shape + x.shape[1:]) for x in out)
 
     def trajectory(self, B, C) -> dict[str, np.ndarray]:
         """Time grid and q, qd, qdd, tau of candidates (..., 7) as numpy: t (T,), others (..., T, 7)."""
         B, C, batch_shape = self._validated(B, C)
         if "trajectory" not in self._jit_cache:
-            fn = lambda b, c: (*self.joint_states(b, c), self.torques(b, c))  # noqa: E731
+            fn = lambda b, c: (*self.joint_states(b, c), self.torques(b, c))
             self._jit_cache["trajectory"] = jax.jit(fn, compiler_options=cpu_compiler_options())
         with jax.default_matmul_precision(self.precision):
             out = self._jit_cache["trajectory"](
@@ -239,23 +251,32 @@ class Evaluator:
         B, C = validate_coefficients(B, C)
         return B.reshape(-1, params.N_JOINTS), C.reshape(-1, params.N_JOINTS), B.shape[:-1]
 
-    def _chunked(self, name: str, fn: Callable, B: np.ndarray, C: np.ndarray):
-        """Apply fn(b, c) (chunk, 7) -> pytree of (chunk, ...) over all rows with lax.map."""
+    def _chunked(self, name: str, fn: Callable, B: np.ndarray, C: np.ndarray, chunk_size: int):
+        """Apply fn(b, c) (chunk, 7) -> tuple of (chunk, ...) arrays to all rows, chunk by chunk.
+
+        One compiled function serves every chunk (the last one is padded by repeating its last row,
+        which keeps every lane finite), so memory is bounded by the chunk size and a new batch size
+        compiles nothing new once it exceeds the chunk size.
+        """
         n = B.shape[0]
-        size = min(self.chunk_size, n)
+        size = min(chunk_size, n)
         n_chunks = -(-n // size)
         pad = n_chunks * size - n
-        if pad:  # repeat the last row: padding with valid coefficients keeps every lane finite
+        if pad:
             B = np.concatenate([B, np.repeat(B[-1:], pad, axis=0)])
             C = np.concatenate([C, np.repeat(C[-1:], pad, axis=0)])
-        B = B.reshape(n_chunks, size, params.N_JOINTS)
-        C = C.reshape(n_chunks, size, params.N_JOINTS)
         if name not in self._jit_cache:
-            mapped = lambda b, c: jax.lax.map(lambda bc: fn(*bc), (b, c))  # noqa: E731
-            self._jit_cache[name] = jax.jit(mapped, compiler_options=cpu_compiler_options())
+            self._jit_cache[name] = jax.jit(fn, compiler_options=cpu_compiler_options())
+        compiled = self._jit_cache[name]
         with jax.default_matmul_precision(self.precision):
-            out = self._jit_cache[name](jnp.asarray(B, self._jdtype), jnp.asarray(C, self._jdtype))
-        return [np.asarray(x).reshape((n_chunks * size,) + x.shape[2:])[:n] for x in out]
+            parts = [
+                compiled(
+                    jnp.asarray(B[i : i + size], self._jdtype),
+                    jnp.asarray(C[i : i + size], self._jdtype),
+                )
+                for i in range(0, n_chunks * size, size)
+            ]
+        return [np.concatenate([np.asarray(p[k]) for p in parts])[:n] for k in range(len(parts[0]))]
 
 
 def validate_coefficients(B, C) -> tuple[np.ndarray, np.ndarray]:
@@ -271,11 +292,15 @@ def validate_coefficients(B, C) -> tuple[np.ndarray, np.ndarray]:
         if x.ndim == 0 or x.shape[-1] != params.N_JOINTS:
             raise ValueError(f"{name} must have shape (..., 7), one value per joint; got {x.shape}")
         if not np.all(np.isfinite(x)):
-            raise ValueError(f"{name} contains NaN or inf at indices {np.argwhere(~np.isfinite(x))[:5].tolist()}")
+            raise ValueError(
+                f"{name} contains NaN or inf at indices {np.argwhere(~np.isfinite(x))[:5].tolist()}"
+            )
     if B.shape != C.shape:
         raise ValueError(f"B and C must have the same shape, got {B.shape} and {C.shape}")
     if np.any(B <= 0):
-        raise ValueError(f"B must be > 0 (the S-curve never leaves its start otherwise); min B = {B.min()}")
+        raise ValueError(
+            f"B must be > 0 (the S-curve never leaves its start otherwise); min B = {B.min()}"
+        )
     if np.any(C < 2):
         raise ValueError(
             f"C must be >= 2: the acceleration ~ t^(C-2) is unbounded at t = 0 otherwise; min C = {C.min()}"

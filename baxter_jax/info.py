@@ -36,7 +36,7 @@ def device() -> dict[str, object]:
 def run_info() -> dict[str, object]:
     """Versions, device, UTC date and the command line."""
     return {
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "command": " ".join(sys.argv),
         "versions": versions(),
         "device": device(),

@@ -48,7 +48,9 @@ def _capsule(a: float, d: float, alpha: float) -> tuple[float, ...]:
     start = (-a, -d * math.sin(alpha), -d * math.cos(alpha))
     if math.hypot(a, d) > 1e-9:
         return (*start, 0.0, 0.0, 0.0)
-    axis = np.array([0.0, math.sin(alpha), math.cos(alpha)])  # coincident frames: draw the joint axis
+    axis = np.array(
+        [0.0, math.sin(alpha), math.cos(alpha)]
+    )  # coincident frames: draw the joint axis
     return (*(-0.06 * axis), *(0.06 * axis))
 
 
@@ -79,11 +81,15 @@ def mjcf_xml(arm: ArmParams | None = None) -> str:
         lo, hi = (math.radians(v) for v in params.JOINT_RANGE_DEG[i])
         lines += [
             f'{indent}<body name="link{i + 1}" pos="{_vec(pos)}" quat="{_vec(quat)}">',
-            f'{indent}  <joint name="{names[i]}" type="hinge" pos="{_num(-a)} 0 0" '
-            f'axis="0 {_num(math.sin(alpha))} {_num(math.cos(alpha))}" range="{_num(lo)} {_num(hi)}" '
-            f'damping="{_num(arm.damping[i])}" armature="{_num(arm.armature[i])}"/>',
-            f'{indent}  <inertial pos="{_vec(arm.com[i])}" mass="{_num(arm.mass[i])}" '
-            f'diaginertia="{_vec(arm.inertia_diag[i])}"/>',
+            (
+                f'{indent}  <joint name="{names[i]}" type="hinge" pos="{_num(-a)} 0 0" '
+                f'axis="0 {_num(math.sin(alpha))} {_num(math.cos(alpha))}" range="{_num(lo)} {_num(hi)}" '
+                f'damping="{_num(arm.damping[i])}" armature="{_num(arm.armature[i])}"/>'
+            ),
+            (
+                f'{indent}  <inertial pos="{_vec(arm.com[i])}" mass="{_num(arm.mass[i])}" '
+                f'diaginertia="{_vec(arm.inertia_diag[i])}"/>'
+            ),
             f'{indent}  <geom name="link{i + 1}_visual" fromto="{_vec(_capsule(a, d, alpha))}"/>',
         ]
         if i == 0:
@@ -99,8 +105,10 @@ def mjcf_xml(arm: ArmParams | None = None) -> str:
     lines += [
         "  </worldbody>",
         "  <tendon>",
-        f'    <spatial name="{SPRING_TENDON}" stiffness="{_num(arm.spring_stiffness)}" '
-        'springlength="0 0" width="0.005" rgba="0.2 0.8 0.2 1">',
+        (
+            f'    <spatial name="{SPRING_TENDON}" stiffness="{_num(arm.spring_stiffness)}" '
+            'springlength="0 0" width="0.005" rgba="0.2 0.8 0.2 1">'
+        ),
         '      <site site="spring_a"/>',
         '      <site site="spring_b"/>',
         "    </spatial>",

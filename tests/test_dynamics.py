@@ -1,0 +1,88 @@
+"""Inverse dynamics: MJX vs C MuJoCo mj_inverse, the Lagrangian route vs MJX, forward round trip."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from conftest import rel_err
+
+from baxter_jax import ArmParams, cpu_compiler_options, mj_model, torque_fn
+
+N_STATES = 64
+
+
+def _states(rng, n=N_STATES):
+    q = rng.uniform(-np.pi, np.pi, (n, 7))
+    qd = rng.uniform(-3, 3, (n, 7))
+    qdd = rng.uniform(-10, 10, (n, 7))
+    return q, qd, qdd
+
+
+def _c_inverse(m, q, qd, qdd):
+    d = mujoco.MjData(m)
+    out = []
+    for state in zip(q, qd, qdd):
+        d.qpos[:], d.qvel[:], d.qacc[:] = state
+        mujoco.mj_inverse(m, d)
+        out.append(d.qfrc_inverse.copy())
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def torques64():
+    """jit-compiled float64 torque functions of both backends, for the default arm."""
+    arm = ArmParams()
+    opts = cpu_compiler_options()
+    return {
+        b: jax.jit(torque_fn(b, arm, jnp.float64), compiler_options=opts)
+        for b in ("mjx", "lagrange")
+    }
+
+
+def test_mjx_matches_c_mujoco(rng, torques64):
+    q, qd, qdd = _states(rng)
+    ref = _c_inverse(mj_model(), q, qd, qdd)
+    tau = np.asarray(torques64["mjx"](q, qd, qdd))
+    errs = [rel_err(tau[i], ref[i]) for i in range(N_STATES)]
+    assert max(errs) <= 1e-10, max(errs)
+
+
+def test_lagrange_matches_mjx(rng, torques64):
+    q, qd, qdd = _states(rng)
+    tau_mjx = np.asarray(torques64["mjx"](q, qd, qdd))
+    tau_lag = np.asarray(torques64["lagrange"](q, qd, qdd))
+    errs = [rel_err(tau_lag[i], tau_mjx[i]) for i in range(N_STATES)]
+    assert max(errs) <= 1e-9, max(errs)
+
+
+def test_any_leading_shape(rng, torques64):
+    q, qd, qdd = (x.reshape(4, 16, 7) for x in _states(rng))
+    flat = np.asarray(torques64["mjx"](*(x.reshape(-1, 7) for x in (q, qd, qdd))))
+    np.testing.assert_array_equal(np.asarray(torques64["mjx"](q, qd, qdd)).reshape(-1, 7), flat)
+
+
+def test_inverse_forward_round_trip(rng, torques64):
+    """C MuJoCo forward dynamics with tau applied returns the qdd that produced tau."""
+    m = mj_model()
+    d = mujoco.MjData(m)
+    q, qd, qdd = _states(rng)
+    tau = np.asarray(torques64["mjx"](q, qd, qdd))
+    for i in range(N_STATES):
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = q[i], qd[i], tau[i]
+        mujoco.mj_forward(m, d)
+        assert rel_err(d.qacc, qdd[i]) <= 1e-9
+
+
+def test_backends_agree_with_damping_armature_and_no_spring(rng):
+    """Options beyond the defaults reach both backends the same way."""
+    arm = ArmParams(spring_stiffness=0.0, damping=(0.5,) * 7, armature=(0.01,) * 7)
+    q, qd, qdd = _states(rng, 8)
+    ref = _c_inverse(mj_model(arm), q, qd, qdd)
+    tau = np.asarray(jax.jit(torque_fn("lagrange", arm, jnp.float64))(q, qd, qdd))
+    assert max(rel_err(tau[i], ref[i]) for i in range(8)) <= 1e-9
+
+
+def test_unknown_backend():
+    with pytest.raises(ValueError, match="unknown backend 'pinocchio'"):
+        torque_fn("pinocchio", ArmParams(), jnp.float64)
