@@ -190,9 +190,7 @@ def _setup_jax(args: argparse.Namespace) -> None:
         try:
             jax.devices("gpu")
         except RuntimeError:
-            raise SystemExit(
-                "error: --device gpu, but JAX sees no GPU (install jax[cuda12])"
-            ) from None
+            raise ValueError("--device gpu, but JAX sees no GPU (install jax[cuda12])") from None
         jax.config.update("jax_platforms", "cuda,gpu")
 
 
@@ -210,7 +208,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from .info import run_info
 
     if (args.B is None) != (args.C is None):
-        raise SystemExit("error: --B and --C go together (7 values each)")
+        raise ValueError("--B and --C go together (7 values each)")
     name = "explicit" if args.B is not None else args.coeffs
     B, C = (
         np.array(v)
@@ -360,8 +358,6 @@ def _bench(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if hasattr(args, "device"):
-        _setup_jax(args)
     handlers = {
         "evaluate": _evaluate,
         "calibrate-spring": _calibrate,
@@ -369,6 +365,8 @@ def main(argv: list[str] | None = None) -> int:
         "bench": _bench,
     }
     try:
+        if hasattr(args, "device"):
+            _setup_jax(args)
         return handlers[args.command](args)
     except (
         ValueError
