@@ -1,0 +1,508 @@
+"""The one optimizer interface: box problems, pytree states, results, checkpoints and the driver.
+
+Every optimizer module (:mod:`.ga`, :mod:`.cmaes`, :mod:`.multistart`) has the same shape:
+
+* ``Config``: frozen dataclass of hyperparameters, validated on construction
+  (``Config.from_dict`` rejects unknown keys, for TOML files);
+* ``init(key, problem, config) -> State``: not necessarily jit-able (it may use host-side
+  quasi-random numbers), evaluates the initial population / trial points;
+* ``step(state, problem, config) -> State``: one generation or a fixed block of iterations,
+  jitted (compiled once per problem and per "structural" config; the hyperparameters listed in
+  the module's ``DYNAMIC`` are passed as traced scalars, so changing them does not recompile);
+  a stopped state is returned unchanged; ``step`` may itself be called inside ``jax.jit``;
+* ``result(state, problem, config) -> Result``: host-side summary in the ORIGINAL variables;
+* ``metrics(state) -> dict``: jitted history fields (best_f, mean_f, n_fev, n_gev, stopped);
+* ``make(problem, config) -> Optimizer``: the same functions with the problem and config bound,
+  which is what :func:`run` drives.
+
+States are frozen dataclass pytrees of arrays (``state.replace(...)``), saved bit-exactly with
+:func:`save_state` / :func:`load_state`. A NaN objective value is stored as +inf everywhere, so
+it can never be the best.
+
+Optimizers work on scaled variables ``z = x * problem.scale`` (the study optimizes B*1e4 and
+C*1e2); the objective always receives original variables ``x = z / scale``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from functools import partial
+from typing import Any, Protocol, TypeVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "BoxProblem",
+    "Optimizer",
+    "Result",
+    "RunOutput",
+    "from_dict",
+    "load_state",
+    "pytree_dataclass",
+    "reflect_into_box",
+    "run",
+    "save_state",
+]
+
+BatchFun = Callable[[jax.Array], jax.Array]
+BatchValueAndGrad = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
+
+T = TypeVar("T")
+
+
+def pytree_dataclass(cls: type[T]) -> type[T]:
+    """Make ``cls`` a frozen dataclass whose fields are all pytree leaves (jit/npz friendly)."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+
+    def replace(self: T, **changes: Any) -> T:
+        return dataclasses.replace(self, **changes)
+
+    cls.replace = replace  # type: ignore[attr-defined]
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+
+
+def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
+    """Build config ``cls`` from a mapping, rejecting unknown keys with the list of allowed ones."""
+    allowed = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    unknown = sorted(set(values) - set(allowed))
+    if unknown:
+        raise ValueError(
+            f"unknown {cls.__module__}.{cls.__name__} option(s) {unknown}; allowed: {allowed}"
+        )
+    return cls(**values)
+
+
+def split_config(config: Any, dynamic: Sequence[str]) -> tuple[Any, dict[str, jax.Array]]:
+    """Split a config into a canonical static part and traced hyperparameters.
+
+    The ``dynamic`` fields become jax scalars (so changing them does not recompile a jitted
+    step) and are reset to their class defaults in the returned static config, which is the
+    hashable key of the compilation cache.
+    """
+    defaults = type(config)()
+    static = dataclasses.replace(config, **{k: getattr(defaults, k) for k in dynamic})
+    hyper = {}
+    for k in dynamic:
+        v = getattr(config, k)
+        hyper[k] = jnp.asarray(v, jnp.int32 if isinstance(v, (int, np.integer)) else float)
+    return static, hyper
+
+
+@partial(jax.jit, static_argnames=("problem",))
+def evaluate_scaled(z: jax.Array, problem: BoxProblem) -> jax.Array:
+    """Jitted :meth:`BoxProblem.eval_scaled` (compiled once per problem and batch shape)."""
+    return problem.eval_scaled(z)
+
+
+def check_range(
+    name: str,
+    value: float,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    integer: bool = False,
+) -> None:
+    """Raise ``ValueError`` naming ``name``, ``value`` and the allowed range if out of range."""
+    lo_b = "(" if low_open or low is None else "["
+    hi_b = ")" if high_open or high is None else "]"
+    allowed = f"{lo_b}{'-inf' if low is None else low}, {'inf' if high is None else high}{hi_b}"
+    kind = "an integer" if integer else "a number"
+    message = f"{name} must be {kind} in {allowed}, got {value!r}"
+    if integer and (isinstance(value, bool) or not isinstance(value, (int, np.integer))):
+        raise ValueError(message)
+    if not integer and (
+        isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))
+    ):
+        raise ValueError(message)
+    bad = math.isnan(float(value)) or (math.isinf(float(value)) and high is not None)
+    if low is not None:
+        bad |= value <= low if low_open else value < low
+    if high is not None:
+        bad |= value >= high if high_open else value > high
+    if bad:
+        raise ValueError(message)
+
+
+def check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
+    """Raise ``ValueError`` if ``value`` is not one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BoxProblem:
+    """A batched, box-constrained minimization problem ``min f(x), lower <= x <= upper``.
+
+    Attributes:
+        lower, upper: (d,) bounds in the original variables, ``lower < upper`` elementwise.
+        fun: maps a jax array (n, d) of points (original variables) to (n,) objective values;
+            must be batched and jit-traceable. NaN values are treated as +inf by every optimizer.
+        value_and_grad: optional (n, d) -> ((n,), (n, d)) with the gradient in original
+            variables; if absent, gradient methods use ``jax.value_and_grad`` of ``sum(fun)``.
+        scale: optional (d,) positive factors; optimizers work on ``z = x * scale``.
+        names: optional names of the d variables.
+
+    Hashing is by identity, so a problem can be a static argument of ``jax.jit``.
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    fun: BatchFun
+    value_and_grad: BatchValueAndGrad | None = None
+    scale: np.ndarray | None = None
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        lower = np.array(self.lower, dtype=np.float64)
+        upper = np.array(self.upper, dtype=np.float64)
+        if lower.ndim != 1 or lower.size == 0 or lower.shape != upper.shape:
+            raise ValueError(
+                f"lower and upper must be non-empty 1-D arrays of equal shape, got "
+                f"{lower.shape} and {upper.shape}"
+            )
+        if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
+            raise ValueError(f"bounds must be finite, got lower={lower}, upper={upper}")
+        bad = np.flatnonzero(~(lower < upper))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(
+                f"lower must be < upper elementwise; at index {i}: lower={lower[i]}, "
+                f"upper={upper[i]}"
+            )
+        scale = np.ones_like(lower) if self.scale is None else np.array(self.scale, np.float64)
+        if scale.shape != lower.shape or not np.all(np.isfinite(scale) & (scale > 0)):
+            raise ValueError(
+                f"scale must be a ({lower.size},) array of positive finite numbers, got {scale}"
+            )
+        if not callable(self.fun):
+            raise TypeError(f"fun must be callable, got {self.fun!r}")
+        if self.value_and_grad is not None and not callable(self.value_and_grad):
+            raise TypeError(f"value_and_grad must be callable or None, got {self.value_and_grad!r}")
+        names = tuple(self.names)
+        if names and len(names) != lower.size:
+            raise ValueError(f"names must have {lower.size} entries, got {len(names)}")
+        for arr in (lower, upper, scale):
+            arr.setflags(write=False)
+        object.__setattr__(self, "lower", lower)
+        object.__setattr__(self, "upper", upper)
+        object.__setattr__(self, "scale", scale)
+        object.__setattr__(self, "names", names)
+
+    @property
+    def dim(self) -> int:
+        """Number of variables d."""
+        return int(self.lower.size)
+
+    def scaled_bounds(self) -> tuple[jax.Array, jax.Array]:
+        """(d,) lower and upper bounds in scaled variables, in the default float dtype."""
+        dt = jnp.result_type(float)
+        return (jnp.asarray(self.lower * self.scale, dt), jnp.asarray(self.upper * self.scale, dt))
+
+    def to_original(self, z: jax.Array) -> jax.Array:
+        """Map scaled points (..., d) to original variables."""
+        return z / jnp.asarray(self.scale, jnp.result_type(z))
+
+    def to_scaled(self, x: jax.Array) -> jax.Array:
+        """Map original points (..., d) to scaled variables."""
+        return x * jnp.asarray(self.scale, jnp.result_type(x))
+
+    def eval_scaled(self, z: jax.Array) -> jax.Array:
+        """Objective at scaled points (n, d) -> (n,), NaN mapped to +inf."""
+        f = jnp.asarray(self.fun(self.to_original(z)))
+        if f.shape != z.shape[:1]:
+            raise ValueError(f"problem.fun must map (n, d) to (n,); got {z.shape} -> {f.shape}")
+        f = f.astype(z.dtype)
+        return jnp.where(jnp.isnan(f), jnp.inf, f)
+
+    def value_and_grad_scaled(self, z: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Objective (n,) and its gradient (n, d) with respect to the SCALED variables.
+
+        Non-finite values become +inf with a zero gradient; NaN gradient entries become 0.
+        """
+        x = self.to_original(z)
+        if self.value_and_grad is not None:
+            f, gx = self.value_and_grad(x)
+        else:
+            f, pullback = jax.vjp(self.fun, x)
+            (gx,) = pullback(jnp.ones_like(f))
+        f = jnp.asarray(f).astype(z.dtype)
+        gz = jnp.asarray(gx).astype(z.dtype) / jnp.asarray(self.scale, z.dtype)
+        if f.shape != z.shape[:1] or gz.shape != z.shape:
+            raise ValueError(
+                f"value_and_grad must map (n, d) to ((n,), (n, d)); got {z.shape} -> "
+                f"({f.shape}, {gz.shape})"
+            )
+        bad = ~jnp.isfinite(f)
+        f = jnp.where(jnp.isnan(f), jnp.inf, f)
+        gz = jnp.where(bad[:, None] | jnp.isnan(gz), 0.0, gz)
+        return f, gz
+
+
+def reflect_into_box(z: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    """Mirror points (..., d) at the bounds (repeatedly) until they lie in [lower, upper]."""
+    width = upper - lower
+    t = jnp.mod(z - lower, 2.0 * width)
+    t = jnp.where(t > width, 2.0 * width - t, t)
+    return jnp.clip(lower + t, lower, upper)
+
+
+def nan_to_inf(f: jax.Array) -> jax.Array:
+    """Replace NaN by +inf so that a NaN can never be the minimum."""
+    return jnp.where(jnp.isnan(f), jnp.inf, f)
+
+
+@dataclasses.dataclass(frozen=True)
+class Result:
+    """Host-side summary of an optimizer state.
+
+    Attributes:
+        x: (d,) best point found, ORIGINAL variables.
+        fun: objective value at ``x`` (+inf if nothing finite was ever seen).
+        n_fev: objective evaluations (points evaluated, including finite-difference points).
+        n_gev: gradient evaluations (0 for derivative-free methods).
+        n_steps: generations (GA, CMA-ES) or the largest per-lane iteration count (multistart).
+        stopped: whether the optimizer's own stopping criterion has fired.
+        reason: human-readable stopping reason ("running" if not stopped).
+    """
+
+    x: np.ndarray
+    fun: float
+    n_fev: int
+    n_gev: int
+    n_steps: int
+    stopped: bool
+    reason: str
+
+
+class Optimizer(Protocol):
+    """What :func:`run` drives: the module functions with problem and config bound."""
+
+    name: str
+    problem: BoxProblem
+    config: Any
+
+    def init(self, key: jax.Array) -> Any: ...
+
+    def step(self, state: Any) -> Any: ...
+
+    def result(self, state: Any) -> Result: ...
+
+    def metrics(self, state: Any) -> dict[str, float]: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """A concrete :class:`Optimizer`: module functions with problem and config bound."""
+
+    name: str
+    problem: BoxProblem
+    config: Any
+    init_fn: Callable[[jax.Array, BoxProblem, Any], Any]
+    step_fn: Callable[..., Any]
+    result_fn: Callable[[Any, BoxProblem, Any], Result]
+    metrics_fn: Callable[[Any], dict[str, jax.Array]]
+
+    def init(self, key: jax.Array) -> Any:
+        """Initial state for PRNG ``key``."""
+        return self.init_fn(key, self.problem, self.config)
+
+    def step(self, state: Any) -> Any:
+        """One jitted step (generation or block of iterations)."""
+        return self.step_fn(state, self.problem, self.config)
+
+    def result(self, state: Any) -> Result:
+        """Host-side result of ``state``."""
+        return self.result_fn(state, self.problem, self.config)
+
+    def metrics(self, state: Any) -> dict[str, float]:
+        """History fields: best_f, mean_f, n_fev, n_gev, stopped (host scalars)."""
+        m = self.metrics_fn(state)
+        return {
+            "best_f": float(m["best_f"]),
+            "mean_f": float(m["mean_f"]),
+            "n_fev": int(m["n_fev"]),
+            "n_gev": int(m["n_gev"]),
+            "stopped": bool(m["stopped"]),
+        }
+
+
+def as_raw_key(key: jax.Array) -> jax.Array:
+    """Return a raw uint32 key array (typed keys are converted), so states save to npz."""
+    key = jnp.asarray(key)
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(key)
+    if key.dtype != jnp.uint32 or key.shape != (2,):
+        raise ValueError(f"key must be a PRNG key, got dtype {key.dtype} shape {key.shape}")
+    return key
+
+
+def save_state(path: str | os.PathLike[str], state: Any) -> None:
+    """Write the pytree ``state`` to an ``.npz`` file (atomically: write then rename)."""
+    leaves = jax.tree_util.tree_flatten_with_path(state)[0]
+    arrays = {f"leaf_{i:04d}": np.asarray(v) for i, (_, v) in enumerate(leaves)}
+    arrays["__paths__"] = np.array([jax.tree_util.keystr(p) for p, _ in leaves])
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_state(path: str | os.PathLike[str], like_state: T) -> T:
+    """Read a state written by :func:`save_state`; ``like_state`` gives structure, shapes, dtypes."""
+    like_leaves = jax.tree_util.tree_flatten_with_path(like_state)[0]
+    with np.load(os.fspath(path)) as data:
+        paths = [str(p) for p in data["__paths__"]]
+        want = [jax.tree_util.keystr(p) for p, _ in like_leaves]
+        if paths != want:
+            raise ValueError(f"checkpoint {path} has fields {paths}, expected {want}")
+        out = []
+        for i, (p, like) in enumerate(like_leaves):
+            arr = data[f"leaf_{i:04d}"]
+            like = np.asarray(like)
+            if arr.shape != like.shape or arr.dtype != like.dtype:
+                raise ValueError(
+                    f"checkpoint field {jax.tree_util.keystr(p)}: got {arr.dtype}{arr.shape}, "
+                    f"expected {like.dtype}{like.shape}"
+                )
+            out.append(jnp.asarray(arr))
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like_state), out)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOutput:
+    """What :func:`run` returns.
+
+    Attributes:
+        result: the optimizer's :class:`Result` for the final state.
+        state: the final state (a pytree).
+        history: per step arrays ``step``, ``best_f``, ``mean_f``, ``n_fev``, ``n_gev``,
+            ``wall_s`` (seconds since the run, or the first of its resumed parts, began).
+        stop: "optimizer" (own criterion), "max_steps" or "callback".
+    """
+
+    result: Result
+    state: Any
+    history: dict[str, np.ndarray]
+    stop: str
+
+
+_HISTORY_FIELDS = ("step", "best_f", "mean_f", "n_fev", "n_gev", "wall_s")
+
+
+def _write_json(path: str, obj: Any) -> None:
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(obj, fh)
+    os.replace(tmp, path)
+
+
+def run(
+    opt: Any,
+    key: jax.Array,
+    problem: BoxProblem,
+    config: Any = None,
+    *,
+    max_steps: int,
+    callback: Callable[[int, Any, dict[str, float]], bool | None] | None = None,
+    checkpoint_dir: str | os.PathLike[str] | None = None,
+    checkpoint_every: int = 0,
+) -> RunOutput:
+    """Drive an optimizer module (``ga``, ``cmaes``, ``multistart``) for up to ``max_steps`` steps.
+
+    Args:
+        opt: an optimizer module (anything with ``make(problem, config)`` and ``Config``).
+        key: PRNG key (raw uint32 or typed).
+        problem: the :class:`BoxProblem`.
+        config: the module's ``Config``; ``None`` uses its defaults.
+        max_steps: total number of steps, counting steps done before a resume.
+        callback: ``callback(step, state, record)`` after each step; returning ``True`` stops.
+        checkpoint_dir: if given, the state and history are saved there every
+            ``checkpoint_every`` steps and at the end, and a run finds its checkpoint there and
+            resumes from it. A resumed run gives bit-identical states to an uninterrupted run.
+        checkpoint_every: save every k steps (0: only at the end).
+
+    Returns:
+        :class:`RunOutput`; stops early when the optimizer's own criterion fires.
+    """
+    check_range("max_steps", max_steps, 0, None, integer=True)
+    check_range("checkpoint_every", checkpoint_every, 0, None, integer=True)
+    config = opt.Config() if config is None else config
+    bound: Bound = opt.make(problem, config)
+    state = bound.init(key)
+    history: dict[str, list[float]] = {k: [] for k in _HISTORY_FIELDS}
+    start, wall0 = 0, 0.0
+    meta = {
+        "optimizer": bound.name,
+        "config": repr(config),
+        "dim": problem.dim,
+        "key": np.asarray(as_raw_key(key)).tolist(),
+    }
+    ckpt = None if checkpoint_dir is None else os.fspath(checkpoint_dir)
+    if ckpt is not None:
+        os.makedirs(ckpt, exist_ok=True)
+        state_path = os.path.join(ckpt, "state.npz")
+        if os.path.exists(state_path):
+            with open(os.path.join(ckpt, "meta.json")) as fh:
+                old = json.load(fh)
+            saved_step = old.pop("step")
+            if old != meta:
+                raise ValueError(f"checkpoint in {ckpt} is for {old}, not for {meta}")
+            state = load_state(state_path, state)
+            with open(os.path.join(ckpt, "history.json")) as fh:
+                history = json.load(fh)
+            start = int(saved_step)
+            wall0 = history["wall_s"][-1] if history["wall_s"] else 0.0
+
+    def save(step: int) -> None:
+        if ckpt is None:
+            return
+        save_state(os.path.join(ckpt, "state.npz"), state)
+        _write_json(os.path.join(ckpt, "history.json"), history)
+        _write_json(os.path.join(ckpt, "meta.json"), {**meta, "step": step})
+
+    t0 = time.perf_counter()
+    stop = "max_steps"
+    step = start
+    if start > 0 and bound.metrics(state)["stopped"]:
+        stop = "optimizer"
+    else:
+        while step < max_steps:
+            state = bound.step(state)
+            step += 1
+            record = bound.metrics(state)
+            stopped = record.pop("stopped")
+            record = {"step": step, **record, "wall_s": wall0 + time.perf_counter() - t0}
+            for k in _HISTORY_FIELDS:
+                history[k].append(record[k])
+            if checkpoint_every and step % checkpoint_every == 0:
+                save(step)
+            if callback is not None and callback(step, state, record):
+                stop = "callback"
+                break
+            if stopped:
+                stop = "optimizer"
+                break
+    save(step)
+    hist = {
+        k: np.asarray(v, dtype=np.int64 if k in ("step", "n_fev", "n_gev") else np.float64)
+        for k, v in history.items()
+    }
+    return RunOutput(result=bound.result(state), state=state, history=hist, stop=stop)

@@ -1,0 +1,389 @@
+"""CMA-ES on the scaled variables, with bounds handled by a smooth box transformation.
+
+The update is the (mu/mu_w, lambda)-CMA-ES of Hansen, "The CMA Evolution Strategy: A Tutorial"
+(arXiv:1604.00772, 2016), with its default constants: recombination weights
+``w_i ∝ ln((lambda+1)/2) - ln i`` for the ``mu = lambda // 2`` best (positive weights only; the
+tutorial's optional negative "active" weights are not used), ``c_sigma = (mu_eff+2)/(d+mu_eff+5)``,
+``d_sigma = 1 + 2 max(0, sqrt((mu_eff-1)/(d+1)) - 1) + c_sigma``,
+``c_c = (4+mu_eff/d)/(d+4+2 mu_eff/d)``, ``c_1 = 2/((d+1.3)^2+mu_eff)``,
+``c_mu = min(1-c_1, 2 (mu_eff-2+1/mu_eff)/((d+2)^2+mu_eff))``, the ``h_sigma`` stall of the
+rank-one update, and an eigendecomposition of C every generation.
+
+Bounds: CMA-ES samples an unbounded "genotype" ``x`` and evaluates ``f(T(x))``, where ``T`` is
+the linear-quadratic box transformation of Hansen's ``cma`` package
+(``BoxConstraintsLinQuadTransformation``), coordinate by coordinate: identity on
+``[l + a_l, u - a_u]``, ``T(x) = l + (x - l + a_l)^2 / (4 a_l)`` below (and
+``u - (x - u - a_u)^2 / (4 a_u)`` above), continued by mirroring at ``l - a_l`` and ``u + a_u``,
+with ``a_l = min(width/2, (1 + |l|)/20)`` (likewise ``a_u``). ``T`` is C1, maps onto the box and
+has zero slope at the pre-image of a bound, so an optimum on a bound becomes a smooth minimum of
+``f(T(x))`` and CMA-ES converges to it at its usual linear rate (plain mirroring or clipping make
+it a kink and converge much more slowly). Every evaluated point ``T(x)`` is feasible; the best
+point and the reported solution are evaluated points.
+
+Initial distribution: mean = box centre (or ``x0``), ``sigma = sigma0 * mean(width)`` and
+``C = diag((width / mean(width))**2)``, i.e. per-coordinate standard deviations
+``sigma0 * width_i`` in scaled variables. Stopping (Hansen's ``cma`` names): ``tolfun`` (range of
+the current values and of the best values of the last ``10 + ceil(30 d / lambda)`` generations),
+``tolx`` (``sigma * max(sqrt(diag C), |p_c|) < tolx``, scaled variables), ``conditioncov``
+(condition number of C above ``condition_limit``), non-finite state, or ``max_generations``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .base import (
+    Bound,
+    BoxProblem,
+    Result,
+    as_raw_key,
+    check_range,
+    from_dict,
+    pytree_dataclass,
+    split_config,
+)
+
+__all__ = [
+    "Config",
+    "State",
+    "box_transform",
+    "box_transform_inverse",
+    "init",
+    "make",
+    "metrics",
+    "result",
+    "step",
+]
+
+RUNNING, MAX_GENERATIONS, TOLFUN, TOLX, CONDITION, NUMERICS = range(6)
+# Hyperparameters passed to the jitted step as traced values (changing them does not recompile).
+DYNAMIC = ("max_generations", "tolfun", "tolx", "condition_limit", "sigma0")
+REASONS = {
+    RUNNING: "running",
+    MAX_GENERATIONS: "maximum number of generations reached",
+    TOLFUN: "tolfun: range of recent objective values below tolfun",
+    TOLX: "tolx: step size in every coordinate below tolx",
+    CONDITION: "conditioncov: condition number of the covariance above condition_limit",
+    NUMERICS: "non-finite mean, step size or covariance",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """CMA-ES hyperparameters.
+
+    Attributes:
+        population_size: lambda; ``None`` = ``4 + floor(3 ln d)``.
+        mu: number of parents; ``None`` = ``lambda // 2``.
+        sigma0: initial standard deviation as a fraction of each box width (scaled variables).
+        x0: initial mean in ORIGINAL variables (d values inside the box); ``None`` = box centre.
+        max_generations: generation limit.
+        tolfun: stop when recent objective values span less than this.
+        tolx: stop when all coordinate standard deviations are below this (scaled variables).
+        tolfun_window: generations of best values in the tolfun test; ``None`` =
+            ``10 + ceil(30 d / lambda)``.
+        condition_limit: stop when the covariance's condition number exceeds this.
+    """
+
+    population_size: int | None = None
+    mu: int | None = None
+    sigma0: float = 0.3
+    x0: tuple[float, ...] | None = None
+    max_generations: int = 1000
+    tolfun: float = 1e-11
+    tolx: float = 1e-11
+    tolfun_window: int | None = None
+    condition_limit: float = 1e14
+
+    def __post_init__(self) -> None:
+        if self.population_size is not None:
+            check_range("population_size", self.population_size, 2, None, integer=True)
+        if self.mu is not None:
+            check_range("mu", self.mu, 1, self.population_size, integer=True)
+        check_range("sigma0", self.sigma0, 0.0, None, low_open=True)
+        if self.x0 is not None:
+            x0 = tuple(float(v) for v in np.asarray(self.x0, dtype=np.float64).reshape(-1))
+            object.__setattr__(self, "x0", x0)
+        check_range("max_generations", self.max_generations, 1, None, integer=True)
+        check_range("tolfun", self.tolfun, 0.0, None)
+        check_range("tolx", self.tolx, 0.0, None)
+        if self.tolfun_window is not None:
+            check_range("tolfun_window", self.tolfun_window, 1, None, integer=True)
+        check_range("condition_limit", self.condition_limit, 1.0, None, low_open=True)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Config:
+        """Build from a mapping (e.g. a TOML table); unknown keys raise ``ValueError``."""
+        return from_dict(cls, values)
+
+
+class Constants(NamedTuple):
+    """Strategy constants derived from the dimension d and the config (Hansen 2016, Table 1)."""
+
+    lam: int
+    mu: int
+    weights: np.ndarray
+    mu_eff: float
+    c_sigma: float
+    d_sigma: float
+    c_c: float
+    c_1: float
+    c_mu: float
+    chi_n: float
+    window: int
+
+
+def constants(d: int, config: Config) -> Constants:
+    """Default CMA-ES constants for dimension ``d``."""
+    lam = config.population_size or 4 + math.floor(3 * math.log(d))
+    mu = config.mu or lam // 2
+    if mu > lam:
+        raise ValueError(f"mu must be <= population_size ({lam}), got {mu}")
+    # Hansen's ln((lambda+1)/2) - ln(i); a user mu above lambda/2 uses ln(mu+1/2) to stay positive.
+    w = math.log(max((lam + 1) / 2, mu + 0.5)) - np.log(np.arange(1, mu + 1))
+    weights = w / w.sum()
+    mu_eff = float(1.0 / np.sum(weights**2))
+    c_sigma = (mu_eff + 2) / (d + mu_eff + 5)
+    d_sigma = 1 + 2 * max(0.0, math.sqrt((mu_eff - 1) / (d + 1)) - 1) + c_sigma
+    c_c = (4 + mu_eff / d) / (d + 4 + 2 * mu_eff / d)
+    c_1 = 2 / ((d + 1.3) ** 2 + mu_eff)
+    c_mu = min(1 - c_1, 2 * (mu_eff - 2 + 1 / mu_eff) / ((d + 2) ** 2 + mu_eff))
+    chi_n = math.sqrt(d) * (1 - 1 / (4 * d) + 1 / (21 * d * d))
+    window = config.tolfun_window or 10 + math.ceil(30 * d / lam)
+    return Constants(lam, mu, weights, mu_eff, c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, window)
+
+
+def _margins(lower: jax.Array, upper: jax.Array) -> tuple[jax.Array, jax.Array]:
+    width = upper - lower
+    return (
+        jnp.minimum(width / 2, (1 + jnp.abs(lower)) / 20),
+        jnp.minimum(width / 2, (1 + jnp.abs(upper)) / 20),
+    )
+
+
+def box_transform(x: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    """Map unbounded points (..., d) into the box [lower, upper] (pycma's lin-quad transform)."""
+    al, au = _margins(lower, upper)
+    width = upper - lower
+    start = lower - 2 * al - width / 2
+    period = 2 * (width + al + au)
+    far = (x < start) | (x > upper + 2 * au + width / 2)
+    x = jnp.where(far, x - period * jnp.floor((x - start) / period), x)
+    x = jnp.where(x > upper + au, 2 * (upper + au) - x, x)
+    x = jnp.where(x < lower - 3 * al, 2 * (lower - al) - x, x)
+    y = jnp.where(
+        x < lower + al,
+        lower + (x - (lower - al)) ** 2 / (4 * al),
+        jnp.where(x < upper - au, x, upper - (x - (upper + au)) ** 2 / (4 * au)),
+    )
+    return jnp.clip(y, lower, upper)
+
+
+def box_transform_inverse(y: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    """A pre-image in [lower - a_l, upper + a_u] of box points y (..., d) under ``box_transform``."""
+    al, au = _margins(lower, upper)
+    return jnp.where(
+        y < lower + al,
+        lower - al + jnp.sqrt(jnp.maximum(4 * al * (y - lower), 0.0)),
+        jnp.where(y < upper - au, y, upper + au - jnp.sqrt(jnp.maximum(4 * au * (upper - y), 0.0))),
+    )
+
+
+@pytree_dataclass
+class State:
+    """CMA-ES state (a pytree of arrays; scaled variables).
+
+    Attributes:
+        key: (2,) uint32 PRNG key.
+        mean: (d,) distribution mean in the unbounded genotype space (see ``box_transform``).
+        sigma: () global step size.
+        cov: (d, d) covariance matrix C.
+        p_sigma, p_c: (d,) evolution paths.
+        generation: () int32 generations done.
+        n_fev: () int32 objective evaluations.
+        best_x: (d,) best evaluated point (in the box), best_f: () its value.
+        values: (lambda,) objective values of the last generation (+inf before the first).
+        best_history: (window,) best value of each of the last generations (NaN before).
+        stop_code: () int32, 0 while running (see ``REASONS``).
+    """
+
+    key: jax.Array
+    mean: jax.Array
+    sigma: jax.Array
+    cov: jax.Array
+    p_sigma: jax.Array
+    p_c: jax.Array
+    generation: jax.Array
+    n_fev: jax.Array
+    best_x: jax.Array
+    best_f: jax.Array
+    values: jax.Array
+    best_history: jax.Array
+    stop_code: jax.Array
+
+
+def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> State:
+    """Initial distribution (no evaluations yet); ``x0`` must lie in the box."""
+    config = config or Config()
+    c = constants(problem.dim, config)
+    lower, upper = problem.scaled_bounds()
+    dt = lower.dtype
+    if config.x0 is None:
+        mean = 0.5 * (lower + upper)
+    else:
+        x0 = np.asarray(config.x0)
+        if x0.shape != (problem.dim,) or np.any(x0 < problem.lower) or np.any(x0 > problem.upper):
+            raise ValueError(
+                f"x0 must be {problem.dim} values inside [lower, upper], got {list(config.x0)}"
+            )
+        mean = box_transform_inverse(problem.to_scaled(jnp.asarray(x0, dt)), lower, upper)
+    width = upper - lower
+    ref = jnp.mean(width)
+    return State(
+        key=as_raw_key(key),
+        mean=mean,
+        sigma=jnp.asarray(config.sigma0 * ref, dt),
+        cov=jnp.diag((width / ref) ** 2),
+        p_sigma=jnp.zeros(problem.dim, dt),
+        p_c=jnp.zeros(problem.dim, dt),
+        generation=jnp.int32(0),
+        n_fev=jnp.int32(0),
+        best_x=box_transform(mean, lower, upper),
+        best_f=jnp.asarray(jnp.inf, dt),
+        values=jnp.full((c.lam,), jnp.inf, dt),
+        best_history=jnp.full((c.window,), jnp.nan, dt),
+        stop_code=jnp.int32(RUNNING),
+    )
+
+
+def _generation(
+    state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config
+) -> State:
+    c = constants(problem.dim, config)
+    lower, upper = problem.scaled_bounds()
+    dt = lower.dtype
+    weights = jnp.asarray(c.weights, dt)
+    key, k_z = jax.random.split(state.key)
+    eigval, basis = jnp.linalg.eigh(state.cov)
+    eigval = jnp.maximum(eigval, 0.0)
+    scales = jnp.sqrt(eigval)
+    z = jax.random.normal(k_z, (c.lam, problem.dim), dt)
+    y = (z * scales) @ basis.T
+    x = state.mean + state.sigma * y
+    x_eval = box_transform(x, lower, upper)
+    f = problem.eval_scaled(x_eval)
+    order = jnp.argsort(f, stable=True)
+    y_sel = y[order[: c.mu]]
+    y_w = weights @ y_sel
+    mean = state.mean + state.sigma * y_w
+    inv_sqrt_y = basis @ ((basis.T @ y_w) / jnp.where(scales > 0, scales, jnp.inf))
+    p_sigma = (1 - c.c_sigma) * state.p_sigma + math.sqrt(
+        c.c_sigma * (2 - c.c_sigma) * c.mu_eff
+    ) * inv_sqrt_y
+    generation = state.generation + 1
+    norm_ps = jnp.linalg.norm(p_sigma)
+    h_sigma = (
+        norm_ps / jnp.sqrt(1 - (1 - c.c_sigma) ** (2.0 * generation))
+        < (1.4 + 2 / (problem.dim + 1)) * c.chi_n
+    ).astype(dt)
+    p_c = (1 - c.c_c) * state.p_c + h_sigma * math.sqrt(c.c_c * (2 - c.c_c) * c.mu_eff) * y_w
+    delta_h = (1 - h_sigma) * c.c_c * (2 - c.c_c)
+    rank_mu = (y_sel * weights[:, None]).T @ y_sel
+    cov = (
+        (1 + c.c_1 * delta_h - c.c_1 - c.c_mu) * state.cov
+        + c.c_1 * jnp.outer(p_c, p_c)
+        + c.c_mu * rank_mu
+    )
+    cov = 0.5 * (cov + cov.T)
+    sigma = state.sigma * jnp.exp(c.c_sigma / c.d_sigma * (norm_ps / c.chi_n - 1))
+
+    gen_best = f[order[0]]
+    better = gen_best < state.best_f
+    best_x = jnp.where(better, x_eval[order[0]], state.best_x)
+    best_f = jnp.where(better, gen_best, state.best_f)
+    history = jnp.roll(state.best_history, -1).at[-1].set(gen_best)
+
+    span = jnp.maximum(jnp.max(history), jnp.max(f)) - jnp.minimum(jnp.min(history), jnp.min(f))
+    tolfun = (generation >= c.window) & (span < hyper["tolfun"])
+    tolx = jnp.all(sigma * jnp.sqrt(jnp.diag(cov)) < hyper["tolx"]) & jnp.all(
+        sigma * jnp.abs(p_c) < hyper["tolx"]
+    )
+    condition = eigval[-1] > hyper["condition_limit"] * jnp.maximum(eigval[0], 0.0)
+    finite = jnp.all(jnp.isfinite(mean)) & jnp.isfinite(sigma) & jnp.all(jnp.isfinite(cov))
+    stop = jnp.select(
+        [~finite, generation >= hyper["max_generations"], tolfun, tolx, condition],
+        [NUMERICS, MAX_GENERATIONS, TOLFUN, TOLX, CONDITION],
+        RUNNING,
+    ).astype(jnp.int32)
+    # A non-finite update is not applied, so the state stays usable.
+    return State(
+        key=key,
+        mean=jnp.where(finite, mean, state.mean),
+        sigma=jnp.where(finite, sigma, state.sigma),
+        cov=jnp.where(finite, cov, state.cov),
+        p_sigma=jnp.where(finite, p_sigma, state.p_sigma),
+        p_c=jnp.where(finite, p_c, state.p_c),
+        generation=generation,
+        n_fev=state.n_fev + c.lam,
+        best_x=best_x,
+        best_f=best_f,
+        values=f,
+        best_history=history,
+        stop_code=stop,
+    )
+
+
+@partial(jax.jit, static_argnames=("problem", "config"))
+def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
+    return jax.lax.cond(
+        state.stop_code != RUNNING,
+        lambda s: s,
+        lambda s: _generation(s, hyper, problem, config),
+        state,
+    )
+
+
+def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
+    """One generation: sample lambda points, evaluate them in one call, update (no-op if stopped)."""
+    static, hyper = split_config(config or Config(), DYNAMIC)
+    return _step(state, hyper, problem=problem, config=static)
+
+
+@jax.jit
+def metrics(state: State) -> dict[str, jax.Array]:
+    """History fields: best_f, mean_f (mean of the last generation's finite values), n_fev, ..."""
+    finite = jnp.isfinite(state.values)
+    mean = jnp.sum(jnp.where(finite, state.values, 0.0)) / jnp.maximum(jnp.sum(finite), 1)
+    return {
+        "best_f": state.best_f,
+        "mean_f": jnp.where(jnp.any(finite), mean, jnp.inf),
+        "n_fev": state.n_fev,
+        "n_gev": jnp.int32(0),
+        "stopped": state.stop_code != RUNNING,
+    }
+
+
+def result(state: State, problem: BoxProblem, config: Config | None = None) -> Result:
+    """Best evaluated point (original variables, inside the box) and the stopping status."""
+    code = int(state.stop_code)
+    return Result(
+        x=np.asarray(problem.to_original(state.best_x)),
+        fun=float(state.best_f),
+        n_fev=int(state.n_fev),
+        n_gev=0,
+        n_steps=int(state.generation),
+        stopped=code != RUNNING,
+        reason=REASONS[code],
+    )
+
+
+def make(problem: BoxProblem, config: Config | None = None) -> Bound:
+    """Bind ``problem`` and ``config``: ``opt.init(key)``, ``opt.step(state)``, ``opt.result(state)``."""
+    return Bound("cmaes", problem, config or Config(), init, step, result, metrics)

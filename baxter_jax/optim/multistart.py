@@ -1,0 +1,579 @@
+"""GlobalSearch-style multistart: batched screening, then vmapped projected-BFGS local searches.
+
+1. **Trial points** (``init``): ``n_sobol`` points of a scrambled Sobol sequence
+   (``scipy.stats.qmc.Sobol``, seeded from the key; the first ``n_sobol`` points of the next
+   power of two) plus ``n_uniform`` uniform draws, all in the box, evaluated in ONE call.
+2. **Screening**: the ``n_starts`` best trial points start local searches (``x0``, if given,
+   always takes lane 0).
+3. **Local searches**, all lanes side by side as one batched computation (``step`` runs a FIXED
+   ``iterations_per_step`` iterations; a lane that has stopped is frozen by masks). The method is
+   a **projected BFGS** in the scaled variables (Bertsekas-style two-metric projection):
+
+   * binding set ``A = {i: z_i = l_i, g_i > 0} ∪ {i: z_i = u_i, g_i < 0}``; the direction is
+     ``p = -M H M g`` with ``M`` the diagonal mask of the free variables and ``H`` the BFGS
+     inverse-Hessian approximation. If ``p`` is not a descent direction, or ``H`` is fresh
+     (first iteration, after a failed line search), the scaled steepest descent
+     ``p = -M g * initial_step * mean(width) / ||M g||_inf`` is used instead;
+   * **bound-aware Armijo backtracking** along the projection arc ``z(a) = clip(z + a p)``,
+     ``a = 1, backtrack, backtrack^2, ...`` (at most ``max_line_search`` trials), accepting the
+     first ``a`` with ``f(z(a)) <= f(z) + armijo * min(g.(z(a) - z), 0)`` and ``f(z(a)) <= f(z)``;
+     the line search is one batched ``lax.while_loop`` over all lanes that ends when every lane
+     has accepted (each trial is one batched objective call; only searching lanes are counted);
+   * BFGS update of ``H`` with ``s = z_new - z``, ``y = g_new - g`` when
+     ``s.y > 1e-10 |s| |y|`` (else skipped); a fresh ``H`` is first set to ``(s.y / y.y) I``;
+   * a failed line search resets ``H`` (steepest descent next); a failure with a fresh ``H``
+     stops the lane.
+
+   Gradients: exact (``problem.value_and_grad``, else ``jax`` autodiff of ``sum(fun)``), or
+   forward finite differences with fmincon's step ``delta_i = h * sign'(z_i) * max(|z_i|, 1)``
+   on the scaled variables (``sign'(0) = 1``; the step is reversed where ``z + delta`` would
+   leave the box, like fmincon's bound-honouring differences), ``h = fd_step`` or
+   ``sqrt(eps)`` (1.49e-8 in float64). A finite-difference gradient costs ``d`` evaluations.
+
+   Per-lane stopping (fmincon-like, scaled variables, infinity norms): projected gradient
+   ``||clip(z - g) - z||_inf <= gtol``; step ``||s||_inf <= xtol (1 + ||z||_inf)``; function
+   change ``|f_old - f_new| <= ftol (1 + |f_old|)``; ``max_iterations``; line-search failure.
+4. **Result**: the best lane, every lane's end point, and the distinct local minima (lanes whose
+   end points agree within ``dedup_tol * width`` in every scaled coordinate are merged), sorted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.stats import qmc
+
+from .base import (
+    Bound,
+    BoxProblem,
+    Result,
+    as_raw_key,
+    check_choice,
+    check_range,
+    evaluate_scaled,
+    from_dict,
+    pytree_dataclass,
+    split_config,
+)
+
+__all__ = [
+    "Config",
+    "LocalMinimum",
+    "MultistartResult",
+    "State",
+    "fd_gradient",
+    "fd_steps",
+    "init",
+    "make",
+    "metrics",
+    "result",
+    "step",
+]
+
+RUNNING, GTOL, XTOL, FTOL, MAX_ITERATIONS, LINE_SEARCH, NONFINITE = range(7)
+LANE_REASONS = {
+    RUNNING: "running",
+    GTOL: "projected gradient <= gtol",
+    XTOL: "relative step <= xtol",
+    FTOL: "relative function change <= ftol",
+    MAX_ITERATIONS: "maximum number of iterations reached",
+    LINE_SEARCH: "line search failed along steepest descent",
+    NONFINITE: "non-finite objective at the start point",
+}
+CONVERGED = (GTOL, XTOL, FTOL)
+# Hyperparameters passed to the jitted step as traced values (changing them does not recompile).
+DYNAMIC = (
+    "fd_step",
+    "max_iterations",
+    "gtol",
+    "xtol",
+    "ftol",
+    "armijo",
+    "backtrack",
+    "max_line_search",
+    "initial_step",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Multistart hyperparameters (tolerances like fmincon's, 1e-6).
+
+    Attributes:
+        n_starts: local searches run side by side.
+        n_sobol: scrambled Sobol trial points.
+        n_uniform: uniform random trial points.
+        x0: optional start point in ORIGINAL variables (always lane 0).
+        gradient: "exact" (value_and_grad or autodiff) or "forward" (finite differences).
+        fd_step: relative finite-difference step h; ``None`` = sqrt(machine epsilon).
+        max_iterations: iterations per lane.
+        iterations_per_step: fixed iterations done by one ``step``.
+        gtol: projected-gradient tolerance (fmincon OptimalityTolerance), scaled variables.
+        xtol: relative step tolerance (fmincon StepTolerance).
+        ftol: relative function-change tolerance (fmincon FunctionTolerance).
+        armijo: sufficient-decrease constant in (0, 1).
+        backtrack: step reduction factor of the line search in (0, 1).
+        max_line_search: trials per line search.
+        initial_step: steepest-descent trial step, fraction of the mean box width.
+        dedup_tol: minima closer than this fraction of the box width (every coordinate) merge.
+    """
+
+    n_starts: int = 32
+    n_sobol: int = 512
+    n_uniform: int = 512
+    x0: tuple[float, ...] | None = None
+    gradient: str = "exact"
+    fd_step: float | None = None
+    max_iterations: int = 200
+    iterations_per_step: int = 10
+    gtol: float = 1e-6
+    xtol: float = 1e-6
+    ftol: float = 1e-6
+    armijo: float = 1e-4
+    backtrack: float = 0.5
+    max_line_search: int = 30
+    initial_step: float = 0.1
+    dedup_tol: float = 1e-3
+
+    def __post_init__(self) -> None:
+        check_range("n_starts", self.n_starts, 1, None, integer=True)
+        check_range("n_sobol", self.n_sobol, 0, None, integer=True)
+        check_range("n_uniform", self.n_uniform, 0, None, integer=True)
+        n_trial = self.n_sobol + self.n_uniform + (self.x0 is not None)
+        if n_trial < self.n_starts:
+            raise ValueError(
+                f"n_sobol + n_uniform (+1 with x0) = {n_trial} trial points must be >= "
+                f"n_starts ({self.n_starts})"
+            )
+        if self.x0 is not None:
+            x0 = tuple(float(v) for v in np.asarray(self.x0, dtype=np.float64).reshape(-1))
+            object.__setattr__(self, "x0", x0)
+        check_choice("gradient", self.gradient, ("exact", "forward"))
+        if self.fd_step is not None:
+            check_range("fd_step", self.fd_step, 0.0, 1.0, low_open=True)
+        check_range("max_iterations", self.max_iterations, 1, None, integer=True)
+        check_range("iterations_per_step", self.iterations_per_step, 1, None, integer=True)
+        check_range("gtol", self.gtol, 0.0, None)
+        check_range("xtol", self.xtol, 0.0, None)
+        check_range("ftol", self.ftol, 0.0, None)
+        check_range("armijo", self.armijo, 0.0, 1.0, low_open=True, high_open=True)
+        check_range("backtrack", self.backtrack, 0.0, 1.0, low_open=True, high_open=True)
+        check_range("max_line_search", self.max_line_search, 1, None, integer=True)
+        check_range("initial_step", self.initial_step, 0.0, None, low_open=True)
+        check_range("dedup_tol", self.dedup_tol, 0.0, None)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Config:
+        """Build from a mapping (e.g. a TOML table); unknown keys raise ``ValueError``."""
+        return from_dict(cls, values)
+
+
+@pytree_dataclass
+class State:
+    """Multistart state: n lanes of local searches (a pytree of arrays, scaled variables).
+
+    Attributes:
+        x: (n, d) current points; f: (n,) values; g: (n, d) gradients (scaled variables).
+        inv_hessian: (n, d, d) BFGS inverse-Hessian approximations.
+        fresh: (n,) bool, ``inv_hessian`` not yet initialised (steepest descent next).
+        iterations, lane_fev, lane_gev: (n,) int32 per-lane iteration/evaluation counts
+            (``lane_fev`` includes line-search trials and finite-difference points).
+        lane_stop: (n,) int32 per-lane stop code (see ``LANE_REASONS``).
+        x_start: (n, d), f_start: (n,) the screened start points and values.
+        n_fev_trial: () int32 trial-point evaluations.
+        steps: () int32 ``step`` calls done; stop_code: () int32, 1 once every lane stopped.
+    """
+
+    x: jax.Array
+    f: jax.Array
+    g: jax.Array
+    inv_hessian: jax.Array
+    fresh: jax.Array
+    iterations: jax.Array
+    lane_fev: jax.Array
+    lane_gev: jax.Array
+    lane_stop: jax.Array
+    x_start: jax.Array
+    f_start: jax.Array
+    n_fev_trial: jax.Array
+    steps: jax.Array
+    stop_code: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalMinimum:
+    """A distinct end point of the local searches.
+
+    Attributes:
+        x: (d,) ORIGINAL variables (the best lane of the cluster); fun: its value.
+        lanes: lanes that ended there; converged: whether any of them met a tolerance.
+    """
+
+    x: np.ndarray
+    fun: float
+    lanes: tuple[int, ...]
+    converged: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class MultistartResult(Result):
+    """:class:`Result` plus per-lane details and the distinct local minima (sorted by value).
+
+    Attributes:
+        minima: distinct minima, best first.
+        lane_x: (n, d) end points (original variables); lane_fun: (n,) values.
+        lane_iterations, lane_fev, lane_gev: (n,) per-lane counts; lane_reason: per-lane reason.
+        x_start: (n, d) start points (original variables); f_start: (n,) start values.
+        n_fev_trial: evaluations spent on the trial points.
+    """
+
+    minima: tuple[LocalMinimum, ...]
+    lane_x: np.ndarray
+    lane_fun: np.ndarray
+    lane_iterations: np.ndarray
+    lane_fev: np.ndarray
+    lane_gev: np.ndarray
+    lane_reason: tuple[str, ...]
+    x_start: np.ndarray
+    f_start: np.ndarray
+    n_fev_trial: int
+
+
+def fd_steps(z: jax.Array, h: float, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    """fmincon's forward-difference steps ``h * sign'(z) * max(|z|, 1)``, reversed at the box.
+
+    Shapes: z (..., d) scaled variables, bounds (d,); returns (..., d).
+    """
+    delta = h * jnp.where(z >= 0, 1.0, -1.0) * jnp.maximum(jnp.abs(z), 1.0)
+    outside = (z + delta > upper) | (z + delta < lower)
+    return jnp.where(outside, -delta, delta)
+
+
+def _default_h(dtype: Any) -> float:
+    return float(math.sqrt(jnp.finfo(dtype).eps))
+
+
+def fd_gradient(
+    problem: BoxProblem, z: jax.Array, f: jax.Array, h: float | jax.Array | None = None
+) -> jax.Array:
+    """Forward-difference gradient (n, d) at scaled points z (n, d) with values f (n,).
+
+    Uses d extra evaluations per point, all in one batched call of ``problem.fun``.
+    """
+    lower, upper = problem.scaled_bounds()
+    h = _default_h(z.dtype) if h is None else h
+    n, d = z.shape
+    delta = fd_steps(z, h, lower, upper)
+    points = z[:, None, :] + jnp.eye(d, dtype=z.dtype)[None] * delta[:, :, None]
+    f_plus = problem.eval_scaled(points.reshape(n * d, d)).reshape(n, d)
+    g = (f_plus - f[:, None]) / delta
+    return jnp.where(jnp.isfinite(g), g, 0.0)
+
+
+def _gradient(
+    problem: BoxProblem, config: Config, hyper: dict[str, jax.Array], z: jax.Array, f: jax.Array
+) -> tuple[jax.Array, int]:
+    """Gradient at scaled points and its cost in objective evaluations per point."""
+    if config.gradient == "forward":
+        return fd_gradient(problem, z, f, hyper["fd_step"]), problem.dim
+    return problem.value_and_grad_scaled(z)[1], 0
+
+
+def _projected_gradient_norm(z: jax.Array, g: jax.Array, lower: jax.Array, upper: jax.Array):
+    return jnp.max(jnp.abs(jnp.clip(z - g, lower, upper) - z), axis=-1)
+
+
+def _split(config: Config) -> tuple[Config, dict[str, jax.Array]]:
+    if config.fd_step is None:
+        config = dataclasses.replace(config, fd_step=_default_h(jnp.result_type(float)))
+    return split_config(config, DYNAMIC)
+
+
+@partial(jax.jit, static_argnames=("problem", "config"))
+def _start(
+    x: jax.Array, f: jax.Array, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config
+) -> dict[str, Any]:
+    lower, upper = problem.scaled_bounds()
+    g, fev = _gradient(problem, config, hyper, x, f)
+    n, d = x.shape
+    pg = _projected_gradient_norm(x, g, lower, upper)
+    stop = jnp.where(~jnp.isfinite(f), NONFINITE, jnp.where(pg <= hyper["gtol"], GTOL, RUNNING))
+    return {
+        "g": g,
+        "inv_hessian": jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (n, d, d)),
+        "lane_fev": jnp.full((n,), fev, jnp.int32),
+        "lane_stop": stop.astype(jnp.int32),
+    }
+
+
+def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> State:
+    """Trial points (Sobol + uniform), one batched evaluation, screening, start gradients."""
+    config = config or Config()
+    key = as_raw_key(key)
+    lower, upper = problem.scaled_bounds()
+    dt, d = lower.dtype, problem.dim
+    rng = np.random.default_rng(np.random.SeedSequence(np.asarray(key).tolist()))
+    parts = []
+    if config.n_sobol:
+        m = math.ceil(math.log2(config.n_sobol))
+        sobol = qmc.Sobol(d, scramble=True, seed=rng).random_base2(m)[: config.n_sobol]
+        parts.append(jnp.asarray(sobol, dt))
+    if config.n_uniform:
+        parts.append(jax.random.uniform(key, (config.n_uniform, d), dt))
+    unit = jnp.concatenate(parts, axis=0) if parts else jnp.zeros((0, d), dt)
+    trial = lower + unit * (upper - lower)
+    n_keep = config.n_starts
+    if config.x0 is not None:
+        x0 = np.asarray(config.x0)
+        if x0.shape != (d,) or np.any(x0 < problem.lower) or np.any(x0 > problem.upper):
+            raise ValueError(f"x0 must be {d} values inside [lower, upper], got {list(config.x0)}")
+        trial = jnp.concatenate([problem.to_scaled(jnp.asarray(x0, dt))[None], trial], axis=0)
+    f_trial = evaluate_scaled(trial, problem)
+    if config.x0 is not None:
+        rest = 1 + jnp.argsort(f_trial[1:], stable=True)[: n_keep - 1]
+        chosen = jnp.concatenate([jnp.zeros((1,), rest.dtype), rest])
+    else:
+        chosen = jnp.argsort(f_trial, stable=True)[:n_keep]
+    x, f = trial[chosen], f_trial[chosen]
+    static, hyper = _split(config)
+    start = _start(x, f, hyper, problem=problem, config=static)
+    n = x.shape[0]
+    return State(
+        x=x,
+        f=f,
+        g=start["g"],
+        inv_hessian=start["inv_hessian"],
+        fresh=jnp.ones((n,), bool),
+        iterations=jnp.zeros((n,), jnp.int32),
+        lane_fev=start["lane_fev"],
+        lane_gev=jnp.ones((n,), jnp.int32),
+        lane_stop=start["lane_stop"],
+        x_start=x,
+        f_start=f,
+        n_fev_trial=jnp.int32(trial.shape[0]),
+        steps=jnp.int32(0),
+        stop_code=jnp.all(start["lane_stop"] != RUNNING).astype(jnp.int32),
+    )
+
+
+def _line_search(
+    problem: BoxProblem,
+    hyper: dict[str, jax.Array],
+    x: jax.Array,
+    f: jax.Array,
+    g: jax.Array,
+    p: jax.Array,
+    active: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Batched projected Armijo backtracking: (x_new, f_new, accepted, trials), lanes in rows."""
+    lower, upper = problem.scaled_bounds()
+
+    def cond(carry):
+        k, searching = carry[0], carry[1]
+        return (k < hyper["max_line_search"]) & jnp.any(searching)
+
+    def body(carry):
+        k, searching, alpha, x_acc, f_acc, trials = carry
+        z = jnp.clip(x + alpha[:, None] * p, lower, upper)
+        fz = problem.eval_scaled(z)
+        slope = jnp.minimum(jnp.sum(g * (z - x), axis=1), 0.0)
+        ok = jnp.isfinite(fz) & (fz <= f + hyper["armijo"] * slope) & (fz <= f)
+        take = searching & ok
+        x_acc = jnp.where(take[:, None], z, x_acc)
+        f_acc = jnp.where(take, fz, f_acc)
+        trials = trials + searching.astype(jnp.int32)
+        searching = searching & ~ok
+        alpha = jnp.where(searching, alpha * hyper["backtrack"], alpha)
+        return k + 1, searching, alpha, x_acc, f_acc, trials
+
+    n = x.shape[0]
+    carry = (jnp.int32(0), active, jnp.ones((n,), x.dtype), x, f, jnp.zeros((n,), jnp.int32))
+    _, searching, _, x_new, f_new, trials = jax.lax.while_loop(cond, body, carry)
+    return x_new, f_new, active & ~searching, trials
+
+
+def _iteration(
+    state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config
+) -> State:
+    """One projected-BFGS iteration of every running lane (stopped lanes are left unchanged)."""
+    lower, upper = problem.scaled_bounds()
+    dt, d = lower.dtype, problem.dim
+    eye = jnp.eye(d, dtype=dt)
+    active = state.lane_stop == RUNNING
+    x, f, g, hinv = state.x, state.f, state.g, state.inv_hessian
+
+    binding = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
+    free = (~binding).astype(dt)
+    mg = free * g
+    sd_scale = (
+        hyper["initial_step"]
+        * jnp.mean(upper - lower)
+        / jnp.maximum(jnp.max(jnp.abs(mg), axis=1), jnp.finfo(dt).tiny)
+    )
+    p_qn = -free * jnp.einsum("nij,nj->ni", hinv, mg)
+    use_sd = state.fresh | ~(jnp.sum(g * p_qn, axis=1) < 0)
+    p = jnp.where(use_sd[:, None], -mg * sd_scale[:, None], p_qn)
+
+    x_new, f_new, accepted, trials = _line_search(problem, hyper, x, f, g, p, active)
+    g_new, fd_cost = _gradient(problem, config, hyper, x_new, f_new)
+    g_new = jnp.where(accepted[:, None], g_new, g)
+
+    s, y = x_new - x, g_new - g
+    sy, yy = jnp.sum(s * y, axis=1), jnp.sum(y * y, axis=1)
+    curvature = accepted & (sy > 1e-10 * jnp.sqrt(jnp.sum(s * s, axis=1) * yy))
+    safe_sy = jnp.where(curvature, sy, 1.0)
+    base = jnp.where(
+        state.fresh[:, None, None],
+        (safe_sy / jnp.where(curvature, yy, 1.0))[:, None, None] * eye,
+        hinv,
+    )
+    rho = (1.0 / safe_sy)[:, None, None]
+    left = eye - rho * s[:, :, None] * y[:, None, :]
+    updated = left @ base @ jnp.swapaxes(left, 1, 2) + rho * s[:, :, None] * s[:, None, :]
+    hinv_new = jnp.where(curvature[:, None, None], updated, hinv)
+    failed = active & ~accepted
+    fresh = jnp.where(curvature, False, state.fresh | failed)
+
+    iterations = state.iterations + active.astype(jnp.int32)
+    pg = _projected_gradient_norm(x_new, g_new, lower, upper)
+    x_norm = jnp.max(jnp.abs(x_new), axis=1)
+    stop = jnp.select(
+        [
+            failed & state.fresh,
+            accepted & (pg <= hyper["gtol"]),
+            accepted & (jnp.max(jnp.abs(s), axis=1) <= hyper["xtol"] * (1 + x_norm)),
+            accepted & (jnp.abs(f - f_new) <= hyper["ftol"] * (1 + jnp.abs(f))),
+            iterations >= hyper["max_iterations"],
+        ],
+        [LINE_SEARCH, GTOL, XTOL, FTOL, MAX_ITERATIONS],
+        RUNNING,
+    ).astype(jnp.int32)
+
+    def keep(new, old):
+        mask = active.reshape((-1,) + (1,) * (new.ndim - 1))
+        return jnp.where(mask, new, old)
+
+    lane_fev = state.lane_fev + trials + fd_cost * accepted.astype(jnp.int32)
+    return state.replace(
+        x=keep(x_new, x),
+        f=keep(f_new, f),
+        g=keep(g_new, g),
+        inv_hessian=keep(hinv_new, hinv),
+        fresh=keep(fresh, state.fresh),
+        iterations=iterations,
+        lane_fev=lane_fev,
+        lane_gev=state.lane_gev + accepted.astype(jnp.int32),
+        lane_stop=keep(stop, state.lane_stop),
+    )
+
+
+def _block(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
+    state = jax.lax.scan(
+        lambda s, _: (_iteration(s, hyper, problem, config), None),
+        state,
+        None,
+        length=config.iterations_per_step,
+    )[0]
+    return state.replace(
+        steps=state.steps + 1,
+        stop_code=jnp.all(state.lane_stop != RUNNING).astype(jnp.int32),
+    )
+
+
+@partial(jax.jit, static_argnames=("problem", "config"))
+def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
+    return jax.lax.cond(
+        state.stop_code != 0, lambda s: s, lambda s: _block(s, hyper, problem, config), state
+    )
+
+
+def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
+    """``iterations_per_step`` iterations of every running lane (jitted; no-op once all stopped)."""
+    static, hyper = _split(config or Config())
+    return _step(state, hyper, problem=problem, config=static)
+
+
+@jax.jit
+def metrics(state: State) -> dict[str, jax.Array]:
+    """History fields: best_f and mean_f over lanes, n_fev, n_gev, stopped."""
+    finite = jnp.isfinite(state.f)
+    mean = jnp.sum(jnp.where(finite, state.f, 0.0)) / jnp.maximum(jnp.sum(finite), 1)
+    return {
+        "best_f": jnp.min(state.f),
+        "mean_f": jnp.where(jnp.any(finite), mean, jnp.inf),
+        "n_fev": state.n_fev_trial + jnp.sum(state.lane_fev),
+        "n_gev": jnp.sum(state.lane_gev),
+        "stopped": state.stop_code != 0,
+    }
+
+
+def distinct_minima(
+    z: np.ndarray, f: np.ndarray, codes: np.ndarray, width: np.ndarray, tol: float
+) -> list[tuple[int, list[int]]]:
+    """Greedy clustering of lane end points: (representative lane, member lanes), best first.
+
+    Shapes: z (n, d) scaled, f (n,), codes (n,), width (d,). Lanes with non-finite f are skipped.
+    """
+    clusters: list[tuple[int, list[int]]] = []
+    for i in np.argsort(f, kind="stable"):
+        if not np.isfinite(f[i]):
+            continue
+        for rep, members in clusters:
+            if np.all(np.abs(z[i] - z[rep]) <= tol * width):
+                members.append(int(i))
+                break
+        else:
+            clusters.append((int(i), [int(i)]))
+    return clusters
+
+
+def result(state: State, problem: BoxProblem, config: Config | None = None) -> MultistartResult:
+    """Best lane, per-lane details and the distinct local minima (original variables)."""
+    config = config or Config()
+    z = np.asarray(state.x)
+    f = np.asarray(state.f)
+    codes = np.asarray(state.lane_stop)
+    x = np.asarray(problem.to_original(state.x))
+    lower, upper = (np.asarray(b) for b in problem.scaled_bounds())
+    minima = tuple(
+        LocalMinimum(
+            x=x[rep],
+            fun=float(f[rep]),
+            lanes=tuple(members),
+            converged=bool(np.isin(codes[members], CONVERGED).any()),
+        )
+        for rep, members in distinct_minima(z, f, codes, upper - lower, config.dedup_tol)
+    )
+    best = int(np.argmin(f))
+    stopped = bool(np.all(codes != RUNNING))
+    lane_fev = np.asarray(state.lane_fev)
+    return MultistartResult(
+        x=x[best],
+        fun=float(f[best]),
+        n_fev=int(state.n_fev_trial) + int(lane_fev.sum()),
+        n_gev=int(np.asarray(state.lane_gev).sum()),
+        n_steps=int(np.asarray(state.iterations).max()),
+        stopped=stopped,
+        reason="all local searches stopped" if stopped else "running",
+        minima=minima,
+        lane_x=x,
+        lane_fun=f,
+        lane_iterations=np.asarray(state.iterations),
+        lane_fev=lane_fev,
+        lane_gev=np.asarray(state.lane_gev),
+        lane_reason=tuple(LANE_REASONS[int(c)] for c in codes),
+        x_start=np.asarray(problem.to_original(state.x_start)),
+        f_start=np.asarray(state.f_start),
+        n_fev_trial=int(state.n_fev_trial),
+    )
+
+
+def make(problem: BoxProblem, config: Config | None = None) -> Bound:
+    """Bind ``problem`` and ``config``: ``opt.init(key)``, ``opt.step(state)``, ``opt.result(state)``."""
+    return Bound("multistart", problem, config or Config(), init, step, result, metrics)

@@ -1,0 +1,201 @@
+"""The shared interface: BoxProblem, NaN handling, checkpoints, resume, determinism, run()."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from optim_problems import D, nan_sphere, rastrigin, sphere_in
+
+from baxter_jax.optim import BoxProblem, cmaes, ga, load_state, multistart, run, save_state
+from baxter_jax.optim.base import reflect_into_box
+
+# (module, problem factory, config, total steps, interruption step)
+CASES = {
+    "ga": (ga, sphere_in, ga.Config(), 30, 13),
+    "cmaes": (cmaes, sphere_in, cmaes.Config(), 60, 25),
+    "multistart": (multistart, rastrigin, multistart.Config(iterations_per_step=2), 6, 3),
+}
+
+
+def _leaves_equal(a, b) -> bool:
+    """Bitwise equality of two pytrees (NaN placeholders included)."""
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(
+        np.asarray(x).dtype == np.asarray(y).dtype
+        and np.asarray(x).shape == np.asarray(y).shape
+        and np.asarray(x).tobytes() == np.asarray(y).tobytes()
+        for x, y in zip(la, lb)
+    )
+
+
+def _sphere(x: jax.Array) -> jax.Array:
+    return jnp.sum(x**2, axis=-1)
+
+
+def test_box_problem_validation() -> None:
+    lo, hi = -np.ones(3), np.ones(3)
+    with pytest.raises(
+        ValueError,
+        match=r"lower must be < upper elementwise; at index 1: "
+        r"lower=-1.0, upper=-2.0",
+    ):
+        BoxProblem(lo, np.array([1.0, -2.0, 1.0]), _sphere)
+    with pytest.raises(ValueError, match="equal shape"):
+        BoxProblem(lo, np.ones(4), _sphere)
+    with pytest.raises(ValueError, match="finite"):
+        BoxProblem(lo, np.array([1.0, np.inf, 1.0]), _sphere)
+    with pytest.raises(ValueError, match="scale must be a"):
+        BoxProblem(lo, hi, _sphere, scale=np.array([1.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="names must have 3 entries"):
+        BoxProblem(lo, hi, _sphere, names=("a",))
+    with pytest.raises(TypeError, match="fun must be callable"):
+        BoxProblem(lo, hi, 3.0)  # type: ignore[arg-type]
+    p = BoxProblem(lo, hi, _sphere, scale=[2.0, 4.0, 8.0])
+    assert p.dim == 3 and p.names == ()
+    np.testing.assert_array_equal(p.scaled_bounds()[1], [2.0, 4.0, 8.0])
+
+
+def test_eval_scaled_nan_is_inf_and_shape_checked() -> None:
+    p = BoxProblem(-np.ones(2), np.ones(2), lambda x: jnp.where(x[:, 0] > 0, jnp.nan, x[:, 1]))
+    f = p.eval_scaled(jnp.array([[0.5, 0.1], [-0.5, 0.2]]))
+    np.testing.assert_array_equal(f, [np.inf, 0.2])
+    bad = BoxProblem(-np.ones(2), np.ones(2), lambda x: x)
+    with pytest.raises(ValueError, match=r"must map \(n, d\) to \(n,\)"):
+        bad.eval_scaled(jnp.zeros((3, 2)))
+
+
+def test_gradients_in_scaled_variables() -> None:
+    scale = np.array([10.0, 0.5, 2.0])
+    auto = BoxProblem(-np.ones(3), np.ones(3), _sphere, scale=scale)
+    given = BoxProblem(
+        -np.ones(3), np.ones(3), _sphere, scale=scale, value_and_grad=lambda x: (_sphere(x), 2 * x)
+    )
+    z = jnp.array([[1.0, 0.2, -0.4], [3.0, -0.1, 0.8]])
+    for p in (auto, given):
+        f, g = p.value_and_grad_scaled(z)
+        np.testing.assert_allclose(f, _sphere(z / scale))
+        np.testing.assert_allclose(g, 2 * z / scale**2)  # d/dz f(z / s) = f'(x) / s
+
+
+def test_reflect_into_box() -> None:
+    lo, hi = jnp.array([0.0, -1.0]), jnp.array([1.0, 3.0])
+    z = jnp.array([[0.25, 2.0], [1.25, -1.5], [-0.25, 3.5], [2.75, 11.0]])
+    np.testing.assert_allclose(
+        reflect_into_box(z, lo, hi), [[0.25, 2.0], [0.75, -0.5], [0.25, 2.5], [0.75, 3.0]]
+    )
+
+
+def test_save_load_roundtrip(tmp_path: Path) -> None:
+    problem = sphere_in()
+    state = ga.step(ga.init(jax.random.PRNGKey(0), problem), problem)
+    save_state(tmp_path / "s.npz", state)
+    loaded = load_state(tmp_path / "s.npz", state)
+    assert type(loaded) is type(state) and _leaves_equal(loaded, state)
+    other = cmaes.init(jax.random.PRNGKey(0), problem)
+    with pytest.raises(ValueError, match="has fields"):
+        load_state(tmp_path / "s.npz", other)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_resume_is_bit_identical(name: str, tmp_path: Path) -> None:
+    mod, factory, cfg, total, cut = CASES[name]
+    problem, key = factory(), jax.random.PRNGKey(7)
+    full = run(mod, key, problem, cfg, max_steps=total)
+
+    class Interrupt(Exception):
+        pass
+
+    def crash(step: int, state, record) -> None:
+        if step == cut:
+            raise Interrupt
+
+    ckpt = tmp_path / name
+    with pytest.raises(Interrupt):  # checkpoints every 2 steps, killed at `cut`
+        run(
+            mod,
+            key,
+            problem,
+            cfg,
+            max_steps=total,
+            callback=crash,
+            checkpoint_dir=ckpt,
+            checkpoint_every=2,
+        )
+    saved = json.loads((ckpt / "meta.json").read_text())["step"]
+    assert saved == cut - cut % 2
+    resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=ckpt, checkpoint_every=2)
+    assert _leaves_equal(resumed.state, full.state)
+    assert resumed.result.fun == full.result.fun and resumed.result.n_fev == full.result.n_fev
+    np.testing.assert_array_equal(resumed.result.x, full.result.x)
+    for field in ("step", "best_f", "mean_f", "n_fev", "n_gev"):
+        np.testing.assert_array_equal(resumed.history[field], full.history[field])
+    # A checkpoint of another configuration is refused.
+    with pytest.raises(ValueError, match="checkpoint in"):
+        run(mod, jax.random.PRNGKey(8), problem, cfg, max_steps=total, checkpoint_dir=ckpt)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_seed_determinism(name: str) -> None:
+    mod, factory, cfg, total, _ = CASES[name]
+    problem = factory()
+    steps = min(total, 5)
+    a = run(mod, jax.random.PRNGKey(11), problem, cfg, max_steps=steps)
+    b = run(mod, jax.random.key(11), problem, cfg, max_steps=steps)  # typed keys work too
+    c = run(mod, jax.random.PRNGKey(12), problem, cfg, max_steps=steps)
+    assert _leaves_equal(a.state, b.state)
+    assert not _leaves_equal(a.state, c.state)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_nan_never_best(name: str) -> None:
+    mod, _, cfg, _, _ = CASES[name]
+    problem = nan_sphere()
+    out = run(mod, jax.random.PRNGKey(0), problem, cfg, max_steps=60)
+    r = out.result
+    assert np.isfinite(r.fun) and r.x[0] <= 0.0
+    np.testing.assert_allclose(r.fun, float(problem.fun(jnp.asarray(r.x)[None])[0]))
+    assert np.all(np.isfinite(out.history["best_f"]))
+    # The best finite value is x0 = 0 (the edge of the NaN region), the others at 0.5: f = 4.
+    assert 4.0 <= r.fun < 10.0
+
+
+def test_all_nan_objective() -> None:
+    problem = BoxProblem(-np.ones(D), np.ones(D), lambda x: jnp.full(x.shape[0], jnp.nan))
+    r = run(ga, jax.random.PRNGKey(0), problem, ga.Config(max_generations=3), max_steps=5).result
+    assert r.fun == np.inf and r.stopped
+
+
+def test_run_history_and_arguments() -> None:
+    problem = sphere_in()
+    out = run(ga, jax.random.PRNGKey(0), problem, max_steps=12)
+    h = out.history
+    assert out.stop == "max_steps" and list(h["step"]) == list(range(1, 13))
+    assert np.all(np.diff(h["best_f"]) <= 0) and np.all(h["mean_f"] >= h["best_f"])
+    assert list(h["n_fev"]) == [200 * (k + 1) for k in range(1, 13)]
+    assert np.all(np.diff(h["wall_s"]) >= 0)
+    stop_early = run(
+        ga,
+        jax.random.PRNGKey(0),
+        problem,
+        max_steps=12,
+        callback=lambda step, state, record: step == 4,
+    )
+    assert stop_early.stop == "callback" and len(stop_early.history["step"]) == 4
+    with pytest.raises(ValueError, match="max_steps must be an integer"):
+        run(ga, jax.random.PRNGKey(0), problem, max_steps=-1)
+
+
+def test_step_inside_user_jit() -> None:
+    problem = sphere_in()
+    cfg = ga.Config(mutation_scale=0.05)  # a traced hyperparameter: no new step compilation
+    state = ga.init(jax.random.PRNGKey(0), problem, cfg)
+    inside = jax.jit(lambda s: ga.step(s, problem, cfg))(state)
+    assert _leaves_equal(inside, ga.step(state, problem, cfg))

@@ -1,0 +1,104 @@
+"""CMA-ES: defaults, box transformation, accuracy on analytic problems."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from optim_problems import (
+    ACTIVE_HIGH,
+    ACTIVE_LOW,
+    CENTER_IN,
+    LOWER,
+    SOLUTION_OUT,
+    UPPER,
+    WIDTH,
+    rastrigin,
+    sphere_in,
+    sphere_out,
+)
+
+from baxter_jax.optim import cmaes, run
+
+
+def test_tutorial_defaults() -> None:
+    c = cmaes.constants(14, cmaes.Config())
+    assert (c.lam, c.mu) == (4 + math.floor(3 * math.log(14)), 5)
+    np.testing.assert_allclose(c.weights.sum(), 1.0)
+    assert np.all(np.diff(c.weights) < 0)
+    np.testing.assert_allclose(c.mu_eff, 1 / np.sum(c.weights**2))
+    np.testing.assert_allclose(c.c_sigma, (c.mu_eff + 2) / (14 + c.mu_eff + 5))
+    np.testing.assert_allclose(c.c_1, 2 / (15.3**2 + c.mu_eff))
+
+
+def test_box_transform() -> None:
+    lo, hi = jnp.asarray(LOWER * 100), jnp.asarray(UPPER * 100)
+    x = jnp.linspace(-3, 3, 601)[:, None] * (hi - lo) + lo
+    y = cmaes.box_transform(x, lo, hi)
+    assert bool(jnp.all((y >= lo) & (y <= hi)))
+    interior = lo + jnp.linspace(0, 1, 101)[:, None] * (hi - lo)
+    back = cmaes.box_transform(cmaes.box_transform_inverse(interior, lo, hi), lo, hi)
+    np.testing.assert_allclose(back, interior, rtol=1e-12, atol=1e-9)
+    mid = 0.5 * (lo + hi)
+    np.testing.assert_array_equal(cmaes.box_transform(mid, lo, hi), mid)  # identity inside
+
+
+def test_sphere_inside() -> None:
+    problem = sphere_in()
+    out = run(cmaes, jax.random.PRNGKey(0), problem, max_steps=1000)
+    assert out.stop == "optimizer"
+    assert out.result.reason.startswith(("tolfun", "tolx"))
+    np.testing.assert_allclose(out.result.x, CENTER_IN, atol=1e-6 * WIDTH.max(), rtol=0)
+    assert np.max(np.abs(out.result.x - CENTER_IN) / WIDTH) < 1e-6
+    assert out.result.n_fev == 11 * out.result.n_steps
+
+
+def test_sphere_outside_bounds_active() -> None:
+    problem = sphere_out()
+    r = run(cmaes, jax.random.PRNGKey(1), problem, max_steps=1000).result
+    assert r.stopped
+    assert np.all((r.x >= LOWER) & (r.x <= UPPER))
+    rel = np.abs(r.x - SOLUTION_OUT) / WIDTH
+    assert np.max(rel[ACTIVE_LOW]) < 1e-8
+    assert np.max(rel[ACTIVE_HIGH]) < 1e-8
+    assert np.max(rel) < 1e-6
+
+
+def test_rastrigin_global_minimum() -> None:
+    """A large population (400) solves 14-D Rastrigin most of the time; 3 seeds are run."""
+    problem = rastrigin()
+    cfg = cmaes.Config(population_size=400)
+    values = [
+        run(cmaes, jax.random.PRNGKey(seed), problem, cfg, max_steps=600).result.fun
+        for seed in range(3)
+    ]
+    assert min(values) < 1e-8
+    assert max(values) < 2.0  # others end at most a couple of unit basins away
+
+
+def test_x0_and_bad_configs() -> None:
+    problem = sphere_in()
+    state = cmaes.init(jax.random.PRNGKey(0), problem, cmaes.Config(x0=tuple(CENTER_IN)))
+    np.testing.assert_allclose(
+        problem.to_original(cmaes.box_transform(state.mean, *problem.scaled_bounds())),
+        CENTER_IN,
+        rtol=1e-12,
+    )
+    with pytest.raises(ValueError, match="x0 must be 14 values inside"):
+        cmaes.init(jax.random.PRNGKey(0), problem, cmaes.Config(x0=tuple(UPPER + 1)))
+    with pytest.raises(
+        ValueError, match=r"population_size must be an integer in \[2, inf\), got 1"
+    ):
+        cmaes.Config(population_size=1)
+    with pytest.raises(ValueError, match=r"sigma0 must be a number in \(0.0, inf\), got 0.0"):
+        cmaes.Config(sigma0=0.0)
+    with pytest.raises(ValueError, match=r"mu must be an integer in \[1, 10\], got 11"):
+        cmaes.Config(population_size=10, mu=11)
+    with pytest.raises(ValueError, match="unknown"):
+        cmaes.Config.from_dict({"lambda": 10})
