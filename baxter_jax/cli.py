@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import sys
@@ -13,6 +14,9 @@ import numpy as np
 from . import params
 
 EXIT_USAGE = 2
+# Subcommands that live in their own module: each has add_parser(subparsers, common) and
+# run(args) -> int; `common(parser)` adds the shared --device/--x64 options.
+COMMAND_MODULES: tuple[str, ...] = ()
 
 
 def _seven_floats(text: str) -> tuple[float, ...]:
@@ -175,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="trajectories timed for the C MuJoCo mj_inverse loop (default 20)",
     )
     bench.add_argument("--out", default="benchmarks/results", help="folder for the JSON record")
+    for name in COMMAND_MODULES:
+        module = importlib.import_module(f".{name}", __package__)
+        module.add_parser(sub, _common).set_defaults(handler=module.run)
     return parser
 
 
@@ -367,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if hasattr(args, "device"):
             _setup_jax(args)
-        return handlers[args.command](args)
+        return (getattr(args, "handler", None) or handlers[args.command])(args)
     except (
         ValueError
     ) as err:  # bad values found past argument parsing (e.g. an endpoint out of range)

@@ -25,7 +25,15 @@ GRAVITY_M_S2 = 9.81  # [SPEC] along -z0 (DH base frame = world frame)
 # --- Standard DH table of the left arm, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) [SPEC §2].
 DH_A_M = (0.069, 0.0, 0.069, 0.0, 0.010, 0.0, 0.0)
 DH_D_M = (0.27035, 0.0, 0.36435, 0.0, 0.37429, 0.0, 0.3945)
-DH_ALPHA_RAD = (-math.pi / 2, math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, math.pi / 2, 0.0)
+DH_ALPHA_RAD = (
+    -math.pi / 2,
+    math.pi / 2,
+    -math.pi / 2,
+    math.pi / 2,
+    -math.pi / 2,
+    math.pi / 2,
+    0.0,
+)
 DH_THETA_OFFSET_RAD = (0.0, math.pi / 2, 0.0, 0.0, 0.0, 0.0, 0.0)  # theta_i = q_i + offset_i
 
 # --- Inertial parameters.
@@ -145,7 +153,9 @@ class ArmParams:
     def __post_init__(self) -> None:
         for name in ("dh_a", "dh_d", "dh_alpha", "dh_theta_offset", "mass", "damping", "armature"):
             if len(getattr(self, name)) != N_JOINTS:
-                raise ValueError(f"ArmParams.{name} needs {N_JOINTS} values, got {getattr(self, name)}")
+                raise ValueError(
+                    f"ArmParams.{name} needs {N_JOINTS} values, got {getattr(self, name)}"
+                )
         if any(m <= 0 for m in self.mass):
             raise ValueError(f"ArmParams.mass must be positive, got {self.mass}")
         if not (math.isfinite(self.spring_stiffness) and self.spring_stiffness >= 0):

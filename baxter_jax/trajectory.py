@@ -45,6 +45,8 @@ def joint_states(
     return q, qd, qdd
 
 
-def arrival_error_deg(B: Array, C: Array, t_final: float, start_deg: Array, end_deg: Array) -> Array:
+def arrival_error_deg(
+    B: Array, C: Array, t_final: float, start_deg: Array, end_deg: Array
+) -> Array:
     """|theta_i(t_f) - end_i| = |A_i| (1 - tanh(B_i t_f^C_i)) in degrees, (..., 7)."""
     return jnp.abs(end_deg - start_deg) * (1.0 - jnp.tanh(B * t_final**C))
