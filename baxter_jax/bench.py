@@ -85,6 +85,7 @@ def run_benchmark(
     dtype: str = "float32",
     chunk_size: int | None = None,
     grad_chunk_size: int | None = None,
+    grad_mode: str = "reverse",
     grad_batches: list[int] | None = None,
     baseline_trajectories: int = 20,
     out_dir: str | pathlib.Path = "benchmarks/results",
@@ -102,7 +103,11 @@ def run_benchmark(
     _write(path, rows)
     for backend in backends:
         ev = Evaluator(
-            backend=backend, dtype=dtype, chunk_size=chunk_size, grad_chunk_size=grad_chunk_size
+            backend=backend,
+            dtype=dtype,
+            chunk_size=chunk_size,
+            grad_chunk_size=grad_chunk_size,
+            grad_mode=grad_mode,
         )
         kinds = [
             ("energy", batches, ev.evaluate, ev.chunk_size),
@@ -120,6 +125,7 @@ def run_benchmark(
                     "dtype": dtype,
                     "batch": n,
                     "chunk_size": chunk,
+                    "grad_mode": grad_mode if kind == "value_and_grad" else None,
                     "first_call_s": first,
                     "wall_s": best,
                     "trajectories_per_s": n / best,

@@ -12,6 +12,7 @@ import warnings
 import numpy as np
 
 from . import params
+from .dynamics import BACKENDS
 
 EXIT_USAGE = 2
 # Subcommands that live in their own module: each has add_parser(subparsers, common) and
@@ -82,9 +83,10 @@ def _common(parser: argparse.ArgumentParser) -> None:
 def _model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backend",
-        choices=("mjx", "lagrange"),
-        default="mjx",
-        help="inverse dynamics: MuJoCo MJX (reference) or the study's Lagrangian route",
+        choices=BACKENDS,
+        default="rnea",
+        help="inverse dynamics: the fused Newton-Euler 'rnea' (fast, default), MuJoCo MJX "
+        "(the reference) or the study's Lagrangian route",
     )
     parser.add_argument(
         "--tf",
@@ -144,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="fit the spring stiffness k so that E_nominal = the study's 29.771 J",
     )
     _common(cal)
-    cal.add_argument("--backend", choices=("mjx", "lagrange"), default="mjx")
+    cal.add_argument("--backend", choices=BACKENDS, default="mjx")
     cal.add_argument("--json", action="store_true", help="print one JSON object")
 
     mod = sub.add_parser("model", help="print, write or check the MJCF model")
@@ -167,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="",
         help="comma-separated candidate counts for value+gradient rows (default none)",
     )
-    bench.add_argument("--backends", default="mjx", help="comma-separated: mjx,lagrange")
+    bench.add_argument("--backends", default="rnea,mjx", help="comma-separated: rnea,mjx,lagrange")
+    bench.add_argument("--grad-mode", choices=("reverse", "forward"), default="reverse")
     bench.add_argument("--chunk-size", type=_int_at_least(1), help="candidates per energy chunk")
     bench.add_argument(
         "--grad-chunk-size", type=_int_at_least(1), help="candidates per value+gradient chunk"
@@ -347,9 +350,9 @@ def _bench(args: argparse.Namespace) -> int:
     from .bench import run_benchmark
 
     backends = [b.strip() for b in args.backends.split(",")]
-    unknown = sorted(set(backends) - {"mjx", "lagrange"})
+    unknown = sorted(set(backends) - {"mjx", "rnea", "lagrange"})
     if unknown:
-        raise ValueError(f"unknown backend(s) {unknown}; expected mjx and/or lagrange")
+        raise ValueError(f"unknown backend(s) {unknown}; expected some of rnea, mjx, lagrange")
     run_benchmark(
         batches=_counts(args.batches),
         grad_batches=_counts(args.grad_batches),
@@ -357,6 +360,7 @@ def _bench(args: argparse.Namespace) -> int:
         dtype="float64" if args.x64 else "float32",
         chunk_size=args.chunk_size,
         grad_chunk_size=args.grad_chunk_size,
+        grad_mode=args.grad_mode,
         baseline_trajectories=args.baseline_trajectories,
         out_dir=args.out,
     )

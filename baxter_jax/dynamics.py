@@ -1,6 +1,7 @@
 """Inverse dynamics backends: tau(q, qd, qdd) for (..., 7) arrays.
 
 - `mjx`: MuJoCo MJX `inverse` (`qfrc_inverse`) on the generated MJCF, the reference (SPEC §4).
+- `rnea`: a fused recursive Newton-Euler on the same compiled model (`rnea.py`), the fast path.
 - `lagrange`: the study's own route (Eqs. 1-8, SPEC §2): D(q) from the link Jacobians, Coriolis and
   centrifugal terms and phi = dP/dq by JAX autodiff of K and P, built straight from the DH table and
   the inertial parameters of `ArmParams`, never from the MJCF. It is the independent check of `mjx`.
@@ -24,11 +25,12 @@ from jax import Array
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
+from . import rnea
 from .model import mj_model
 from .params import ArmParams
 
 TorqueFn = Callable[[Array, Array, Array], Array]
-BACKENDS = ("mjx", "lagrange")
+BACKENDS = ("mjx", "rnea", "lagrange")
 
 
 def _cast_floats(tree, dtype):
@@ -124,10 +126,26 @@ def lagrange_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
     return jnp.vectorize(torque, signature="(n),(n),(n)->(n)")
 
 
+def rnea_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
+    """Fused recursive Newton-Euler on the compiled MJCF model: qfrc_inverse for (..., 7) states."""
+    chain = rnea.chain_from_model(mj_model(arm))
+
+    def torque(q: Array, qd: Array, qdd: Array) -> Array:
+        q, qd, qdd = jnp.broadcast_arrays(q, qd, qdd)
+        columns = [[x[..., j] for j in range(x.shape[-1])] for x in (q, qd, qdd)]
+        tau = rnea.inverse_dynamics(chain, *columns, jnp.cos, jnp.sin)
+        shape = q.shape[:-1]
+        return jnp.stack([jnp.broadcast_to(jnp.asarray(t, dtype), shape) for t in tau], axis=-1)
+
+    return torque
+
+
 def torque_fn(backend: str, arm: ArmParams, dtype) -> TorqueFn:
     """Inverse dynamics of the named backend ('mjx' or 'lagrange')."""
     if backend == "mjx":
         return mjx_torque_fn(arm, dtype)
+    if backend == "rnea":
+        return rnea_torque_fn(arm, dtype)
     if backend == "lagrange":
         return lagrange_torque_fn(arm, dtype)
     raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")

@@ -27,6 +27,7 @@ from .params import ArmParams
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 ENERGY_MEASURES = ("abs", "positive")
 PRECISIONS = ("highest", "high", "default")
+GRAD_MODES = ("reverse", "forward")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,35 +80,43 @@ def trapezoid(y: Array, dt: float) -> Array:
     return dt * (jnp.sum(y, axis=-2) - 0.5 * (y[..., 0, :] + y[..., -1, :]))
 
 
-def default_chunk_size(gradient: bool = False) -> int:
+def default_chunk_size(backend: str = "rnea", gradient: bool = False) -> int:
     """Candidates per compiled chunk: bounded memory at any batch size.
 
-    Measured on one H100 (float32, MJX, 1201 samples): energy chunks of 1024 / 8192 peak at
-    2.3 / 18.7 GB for 3.7e4 / 4.2e4 trajectories/s; reverse-mode gradient chunks of 1024 peak at
-    10.5 GB and 8192 ran out of memory (63 GB asked). On the CPU small chunks cost nothing.
+    Measured on one H100 (float32, 1201 samples): MJX energy chunks of 1024 / 8192 peak at 2.3 / 18.7 GB
+    for 3.7e4 / 4.2e4 trajectories/s and its reverse-mode gradient chunks of 8192 ran out of memory
+    (63 GB asked, 1024 peak at 10.5 GB); rnea energy chunks of 4096 / 32768 peak at 1.0 / 7.5 GB; the
+    Lagrangian route asked for 164 GB at 4096. On the CPU small chunks cost nothing.
     """
     if jax.default_backend() == "cpu":
         return 32
-    return 1024 if gradient else 4096
+    sizes = {"mjx": (4096, 1024), "rnea": (8192, 4096), "lagrange": (256, 64)}
+    return sizes[backend][1 if gradient else 0]
 
 
-def cpu_compiler_options() -> dict[str, str] | None:
-    """XLA options that make MJX fast on XLA:CPU (SPEC §7), or None on other backends.
+def cpu_compiler_options(backend: str = "mjx") -> dict[str, str] | None:
+    """XLA options that make the MJX backend fast on XLA:CPU (SPEC §7), or None where not needed.
 
-    XLA:CPU's fusion pass makes MJX's small-matrix kinematics about 500x slower than without it;
-    disabling it per compiled function (not through XLA_FLAGS) leaves a GPU and the user's own code alone.
+    XLA:CPU's fusion pass makes MJX's small-matrix kinematics about 700x slower than without it
+    (13 s vs 0.017 s per 1201-sample trajectory on 2 cores). The fused `rnea` backend is the opposite
+    case: it is written for fusion and runs 2x faster with it, so it keeps XLA's defaults. The option
+    is set per compiled function (not through XLA_FLAGS), so GPUs and the user's own code are untouched.
     """
-    return {"xla_disable_hlo_passes": "fusion"} if jax.default_backend() == "cpu" else None
+    if backend == "mjx" and jax.default_backend() == "cpu":
+        return {"xla_disable_hlo_passes": "fusion"}
+    return None
 
 
 class Evaluator:
     """Energy and constraints of S-curve trajectories for one model, task and numerics setting.
 
-    backend: 'mjx' (reference) or 'lagrange'; dtype: 'float32' or 'float64' (needs jax_enable_x64);
+    backend: 'rnea' (fused Newton-Euler on the MJCF model, the fast default), 'mjx' (MuJoCo MJX
+    `qfrc_inverse`, the reference every backend is tested against) or 'lagrange'; dtype: 'float32' or 'float64' (needs jax_enable_x64);
     precision: matmul precision ('highest' by default: TF32 would make float32 wrong at 1e-2 on GPU);
     energy_measure: 'abs' (sum |tau qd|, the study's) or 'positive' (positive work only);
     chunk_size, grad_chunk_size: candidates per compiled chunk in `evaluate` and in `energy_and_grad`
-    (None: `default_chunk_size` of the device).
+    (None: `default_chunk_size` of the device); grad_mode: 'reverse' (jax.grad) or 'forward'
+    (jax.jacfwd over the 14 coefficients: no stored residuals, more arithmetic).
     """
 
     def __init__(
@@ -115,12 +124,13 @@ class Evaluator:
         task: Task | None = None,
         arm: ArmParams | None = None,
         *,
-        backend: str = "mjx",
+        backend: str = "rnea",
         dtype: str = "float32",
         precision: str = "highest",
         energy_measure: str = "abs",
         chunk_size: int | None = None,
         grad_chunk_size: int | None = None,
+        grad_mode: str = "reverse",
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -137,6 +147,8 @@ class Evaluator:
             raise ValueError(
                 f"unknown energy measure {energy_measure!r}; expected one of {ENERGY_MEASURES}"
             )
+        if grad_mode not in GRAD_MODES:
+            raise ValueError(f"unknown grad_mode {grad_mode!r}; expected one of {GRAD_MODES}")
         for name, value in (("chunk_size", chunk_size), ("grad_chunk_size", grad_chunk_size)):
             if value is not None and (int(value) != value or value < 1):
                 raise ValueError(f"{name} must be a positive integer, got {value}")
@@ -146,8 +158,9 @@ class Evaluator:
         self.dtype = dtype
         self.precision = precision
         self.energy_measure = energy_measure
-        self.chunk_size = int(chunk_size or default_chunk_size())
-        self.grad_chunk_size = int(grad_chunk_size or default_chunk_size(gradient=True))
+        self.grad_mode = grad_mode
+        self.chunk_size = int(chunk_size or default_chunk_size(backend))
+        self.grad_chunk_size = int(grad_chunk_size or default_chunk_size(backend, gradient=True))
         self._jdtype = DTYPES[dtype]
         self._torque = torque_fn(backend, self.arm, self._jdtype)
         self._t = jnp.asarray(self.task.times(), self._jdtype)
@@ -224,7 +237,14 @@ class Evaluator:
         Returns energy (...), dE/dB (..., 7), dE/dC (..., 7).
         """
         B, C, batch_shape = self._validated(B, C)
-        single = jax.value_and_grad(lambda b, c: self.energy(b, c), argnums=(0, 1))
+        if self.grad_mode == "reverse":
+            single = jax.value_and_grad(lambda b, c: self.energy(b, c), argnums=(0, 1))
+        else:
+            jac = jax.jacfwd(lambda b, c: (self.energy(b, c),) * 2, argnums=(0, 1), has_aux=True)
+
+            def single(b, c):
+                grads, value = jac(b, c)
+                return value, grads
 
         def chunk(b, c):
             e, (gb, gc) = jax.vmap(single)(b, c)
@@ -238,7 +258,9 @@ class Evaluator:
         B, C, batch_shape = self._validated(B, C)
         if "trajectory" not in self._jit_cache:
             fn = lambda b, c: (*self.joint_states(b, c), self.torques(b, c))
-            self._jit_cache["trajectory"] = jax.jit(fn, compiler_options=cpu_compiler_options())
+            self._jit_cache["trajectory"] = jax.jit(
+                fn, compiler_options=cpu_compiler_options(self.backend)
+            )
         with jax.default_matmul_precision(self.precision):
             out = self._jit_cache["trajectory"](
                 jnp.asarray(B, self._jdtype), jnp.asarray(C, self._jdtype)
@@ -266,7 +288,7 @@ class Evaluator:
             B = np.concatenate([B, np.repeat(B[-1:], pad, axis=0)])
             C = np.concatenate([C, np.repeat(C[-1:], pad, axis=0)])
         if name not in self._jit_cache:
-            self._jit_cache[name] = jax.jit(fn, compiler_options=cpu_compiler_options())
+            self._jit_cache[name] = jax.jit(fn, compiler_options=cpu_compiler_options(self.backend))
         compiled = self._jit_cache[name]
         with jax.default_matmul_precision(self.precision):
             parts = [

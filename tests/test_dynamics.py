@@ -33,19 +33,26 @@ def _c_inverse(m, q, qd, qdd):
 def torques64():
     """jit-compiled float64 torque functions of both backends, for the default arm."""
     arm = ArmParams()
-    opts = cpu_compiler_options()
     return {
-        b: jax.jit(torque_fn(b, arm, jnp.float64), compiler_options=opts)
-        for b in ("mjx", "lagrange")
+        b: jax.jit(torque_fn(b, arm, jnp.float64), compiler_options=cpu_compiler_options(b))
+        for b in ("mjx", "rnea", "lagrange")
     }
 
 
-def test_mjx_matches_c_mujoco(rng, torques64):
+@pytest.mark.parametrize("backend", ["mjx", "rnea"])
+def test_matches_c_mujoco(rng, torques64, backend):
     q, qd, qdd = _states(rng)
     ref = _c_inverse(mj_model(), q, qd, qdd)
-    tau = np.asarray(torques64["mjx"](q, qd, qdd))
+    tau = np.asarray(torques64[backend](q, qd, qdd))
     errs = [rel_err(tau[i], ref[i]) for i in range(N_STATES)]
     assert max(errs) <= 1e-10, max(errs)
+
+
+def test_rnea_matches_mjx(rng, torques64):
+    q, qd, qdd = _states(rng)
+    tau_mjx = np.asarray(torques64["mjx"](q, qd, qdd))
+    tau = np.asarray(torques64["rnea"](q, qd, qdd))
+    assert max(rel_err(tau[i], tau_mjx[i]) for i in range(N_STATES)) <= 1e-12
 
 
 def test_lagrange_matches_mjx(rng, torques64):
@@ -74,13 +81,14 @@ def test_inverse_forward_round_trip(rng, torques64):
         assert rel_err(d.qacc, qdd[i]) <= 1e-9
 
 
-def test_backends_agree_with_damping_armature_and_no_spring(rng):
-    """Options beyond the defaults reach both backends the same way."""
-    arm = ArmParams(spring_stiffness=0.0, damping=(0.5,) * 7, armature=(0.01,) * 7)
+@pytest.mark.parametrize("backend", ["rnea", "lagrange"])
+def test_backends_agree_with_damping_armature_and_another_spring(rng, backend):
+    """Options beyond the defaults reach every backend as they reach C MuJoCo."""
+    arm = ArmParams(spring_stiffness=3000.0, damping=(0.5,) * 7, armature=(0.01,) * 7)
     q, qd, qdd = _states(rng, 8)
     ref = _c_inverse(mj_model(arm), q, qd, qdd)
-    tau = np.asarray(jax.jit(torque_fn("lagrange", arm, jnp.float64))(q, qd, qdd))
-    assert max(rel_err(tau[i], ref[i]) for i in range(8)) <= 1e-9
+    tau = np.asarray(jax.jit(torque_fn(backend, arm, jnp.float64))(q, qd, qdd))
+    assert max(rel_err(tau[i], ref[i]) for i in range(8)) <= 1e-10
 
 
 def test_unknown_backend():

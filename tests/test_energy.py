@@ -39,27 +39,32 @@ def test_nominal_energy_is_the_calibration_target(report64):
     assert report64.energy_J[0] == pytest.approx(params.STUDY_NOMINAL_ENERGY_J, rel=1e-10)
 
 
-def test_lagrange_route_matches_mjx_energies(report64, batch):
-    lag = Evaluator(backend="lagrange", dtype="float64", chunk_size=CHUNK).evaluate(*batch)
+@pytest.mark.parametrize(("backend", "tol"), [("rnea", 1e-12), ("lagrange", 1e-9)])
+def test_backends_match_mjx_energies(report64, batch, backend, tol):
+    lag = Evaluator(backend=backend, dtype="float64", chunk_size=CHUNK).evaluate(*batch)
     for field in report64._fields:
         ref, got = getattr(report64, field), getattr(lag, field)
         if ref.dtype == bool:
             np.testing.assert_array_equal(got, ref, err_msg=field)
         else:
             for i in range(len(ref)):
-                assert rel_err(got[i], ref[i]) <= 1e-9, (field, i)
+                assert rel_err(got[i], ref[i]) <= tol, (field, i)
 
 
 def test_float32_matches_float64(report64, batch, tmp_path):
-    """A float32 run (in a process without jax_enable_x64, as users run it) vs float64."""
+    """Float32 runs of MJX and rnea (in a process without jax_enable_x64, as users run it) vs float64."""
     np.savez(tmp_path / "batch.npz", B=batch[0], C=batch[1])
     code = (
         "import sys, numpy as np\n"
         "from baxter_jax import Evaluator\n"
         "d = np.load(sys.argv[1])\n"
-        f"r = Evaluator(dtype='float32', chunk_size={CHUNK}).evaluate(d['B'], d['C'])\n"
-        "assert r.energy_J.dtype == np.float32, r.energy_J.dtype\n"
-        "np.save(sys.argv[2], r.energy_J)\n"
+        "out = []\n"
+        "for backend in ('mjx', 'rnea'):\n"
+        f"    ev = Evaluator(backend=backend, dtype='float32', chunk_size={CHUNK})\n"
+        "    r = ev.evaluate(d['B'], d['C'])\n"
+        "    assert r.energy_J.dtype == np.float32, r.energy_J.dtype\n"
+        "    out.append(r.energy_J)\n"
+        "np.save(sys.argv[2], np.array(out))\n"
     )
     out = tmp_path / "e32.npy"
     run = subprocess.run(
@@ -84,6 +89,18 @@ def test_gradients_match_central_differences(mjx64, batch):
     e = mjx64.evaluate(pts[:, :7], pts[:, 7:]).energy_J
     fd = (e[:14] - e[14:]) / (2 * h)
     np.testing.assert_allclose(np.concatenate([gB[i], gC[i]]), fd, rtol=2e-6, atol=1e-7)
+
+
+def test_rnea_gradients_match_mjx(mjx64, batch):
+    B, C = (x[:CHUNK] for x in batch)
+    ref = mjx64.energy_and_grad(B, C)
+    for mode in ("reverse", "forward"):
+        rnea = Evaluator(backend="rnea", dtype="float64", grad_mode=mode, grad_chunk_size=CHUNK)
+        got = rnea.energy_and_grad(B, C)
+        for i in range(CHUNK):
+            g_ref = np.concatenate([ref[1][i], ref[2][i]])
+            assert rel_err(np.concatenate([got[1][i], got[2][i]]), g_ref) <= 1e-12, (mode, i)
+        np.testing.assert_allclose(got[0], ref[0], rtol=1e-12)
 
 
 def test_energy_converges_with_the_sample_count():
@@ -194,7 +211,7 @@ def test_out_of_bounds_is_allowed_but_flagged(mjx64):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"backend": "rnea"}, "unknown backend"),
+        ({"backend": "pinocchio"}, "unknown backend"),
         ({"dtype": "float16"}, "unknown dtype"),
         ({"precision": "tf32"}, "unknown precision"),
         ({"energy_measure": "net"}, "unknown energy measure"),
