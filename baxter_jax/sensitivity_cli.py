@@ -1,0 +1,805 @@
+"""Sensitivity of the trajectory energy over a preset's box, and the `baxter-jax sensitivity` command.
+
+The 14 variables are x = (B_1..B_7, C_1..C_7) of the S-curves (SPEC §3), uniform on the box of a
+formulation preset (`params.box_bounds`); the output is the energy E (J) of the default task.
+
+- :func:`energy_gradient_sensitivity`: exact dE/dx (reverse mode, `Evaluator.energy_and_grad`) at N
+  points; per-variable statistics on the raw variables and on the study's scaled ones
+  (u = B * 1e4, C * 1e2, Eqs. 17-18), the DGSM and its bound on the total Sobol' index.
+- :func:`energy_sobol`: first-order and total Sobol' indices of E from the Saltelli design
+  (N (d + 2) batched `Evaluator.evaluate` calls), with the constraints of SPEC §4 (torque, velocity,
+  arrival) reported beside them as the fraction of sampled points that satisfy each.
+- :func:`study_claims`: whether the study's sensitivity claims (SPEC §5: dE/dB dominates dE/dC;
+  B1 and B2, i.e. S0 and S1, dominate) hold for a per-variable measure, computed from the numbers.
+
+`--function ishigami` runs the same command path on the Ishigami function (a = 7, b = 0.1) and
+compares with its analytic indices: a self-check of the estimators.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from scipy.stats import norm
+
+from . import params
+from .dynamics import BACKENDS
+from .sensitivity import (
+    GradientResult,
+    SobolResult,
+    gradient_sensitivity,
+    sobol_analyze,
+    sobol_design,
+    sobol_indices,
+)
+from .sensitivity._common import check_n, padded_chunks
+from .sensitivity.analytic import (
+    ISHIGAMI_LOWER,
+    ISHIGAMI_UPPER,
+    ishigami,
+    ishigami_dgsm,
+    ishigami_indices,
+)
+
+PRESETS: tuple[str, ...] = ("paper", "paper-t5", "strict")
+METHODS: tuple[str, ...] = ("gradient", "sobol")
+FUNCTIONS: tuple[str, ...] = ("energy", "ishigami")
+SAMPLINGS: tuple[str, ...] = ("sobol", "uniform")
+
+VARIABLE_NAMES: tuple[str, ...] = tuple(f"B{j + 1}" for j in range(params.N_JOINTS)) + tuple(
+    f"C{j + 1}" for j in range(params.N_JOINTS)
+)
+# The study's scaled variables u = x * scale (Eqs. 17-18): B * 1e4, C * 1e2.
+VARIABLE_SCALE = np.array([params.B_SCALE] * params.N_JOINTS + [params.C_SCALE] * params.N_JOINTS)
+ISHIGAMI_NAMES: tuple[str, ...] = ("x1", "x2", "x3")
+
+
+def energy_box(preset: str) -> tuple[np.ndarray, np.ndarray]:
+    """The preset's box as (lower, upper), each (14,): B_1..B_7 then C_1..C_7."""
+    b_lo, b_hi, c_lo, c_hi = params.box_bounds(preset)
+    return np.concatenate([b_lo, c_lo]), np.concatenate([b_hi, c_hi])
+
+
+def _default_evaluator(backend: str = "rnea"):
+    """The default task and model, in float64 when 64-bit JAX is on, else float32."""
+    import jax
+
+    from .energy import Evaluator
+
+    return Evaluator(backend=backend, dtype="float64" if jax.config.jax_enable_x64 else "float32")
+
+
+def _check_choice(value: str, choices: Sequence[str], what: str) -> str:
+    if value not in choices:
+        raise ValueError(f"unknown {what} {value!r}; expected one of {tuple(choices)}")
+    return value
+
+
+class ProgressBar:
+    """A dependency-free progress bar on a stream (stderr by default): chunks done / total, ETA.
+
+    On a terminal it redraws one line in place; elsewhere (a log file, a pipe) it writes a line at
+    the first chunk, at every further 10 % and at the end. The ETA leaves out the first chunk,
+    which carries the compilation.
+    """
+
+    def __init__(self, total: int, label: str, *, stream: IO[str] | None = None) -> None:
+        self.total = max(int(total), 1)
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self.done = 0
+        self._start = time.perf_counter()
+        self._first_done_at: float | None = None
+        self._last_decile = -1
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def update(self, n: int = 1) -> None:
+        """Mark n more chunks done and redraw."""
+        self.done = min(self.done + n, self.total)
+        now = time.perf_counter()
+        if self._first_done_at is None:
+            self._first_done_at = now
+        decile = (10 * self.done) // self.total
+        if self._tty:
+            self.stream.write("\r" + self._line(now))
+            if self.done == self.total:
+                self.stream.write("\n")
+        elif self.done == 1 or decile > self._last_decile or self.done == self.total:
+            self.stream.write(self._line(now) + "\n")
+        self._last_decile = decile
+        self.stream.flush()
+
+    def _line(self, now: float) -> str:
+        width = 24
+        filled = (width * self.done) // self.total
+        bar = "#" * filled + "-" * (width - filled)
+        elapsed = now - self._start
+        after_first = self.done - 1
+        if self.done == self.total:
+            eta = "done"
+        elif after_first > 0 and self._first_done_at is not None:
+            per_chunk = (now - self._first_done_at) / after_first
+            eta = f"ETA {_seconds(per_chunk * (self.total - self.done))}"
+        else:
+            eta = "ETA --"
+        return (
+            f"{self.label} [{bar}] {self.done}/{self.total} chunks, "
+            f"{_seconds(elapsed)} elapsed, {eta}"
+        )
+
+
+def _seconds(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
+
+
+# ---- energy: gradient-based sensitivity ------------------------------------------------------
+
+
+def energy_gradient_sensitivity(
+    preset: str,
+    n: int,
+    *,
+    seed: int = 0,
+    method: str = "sobol",
+    evaluator=None,
+    progress: bool = False,
+) -> GradientResult:
+    """Exact-gradient global sensitivity (DGSM) of the energy over a preset's box.
+
+    Args:
+        preset: 'paper', 'paper-t5' or 'strict' (the box of `params.box_bounds`).
+        n: number of sample points N >= 2 (a power of 2 for method='sobol').
+        seed: seed of the sample.
+        method: 'sobol' (scrambled Sobol' points) or 'uniform' (i.i.d., as the study).
+        evaluator: an `Evaluator` (default: the default task, float64 under 64-bit JAX, else
+            float32); its `grad_chunk_size` sets the points per compiled call.
+        progress: draw a progress bar on stderr.
+
+    Returns:
+        A `GradientResult` over the 14 variables B1..B7, C1..C7 (raw units: J per unit of B_i or
+        C_i; `scaled`: J per unit of B_i * 1e4 or C_i * 1e2), with the samples kept (`points`
+        (N, 14), `values` (N,) in J, `gradients` (N, 14)).
+    """
+    lower, upper = energy_box(preset)
+    _check_choice(method, SAMPLINGS, "sampling method")
+    n = check_n(n, "n (number of sample points)")
+    ev = evaluator if evaluator is not None else _default_evaluator()
+    chunk = int(ev.grad_chunk_size)
+    bar = ProgressBar(-(-n // min(chunk, n)), "dE/dx") if progress else None
+    j = params.N_JOINTS
+
+    def value_and_grad(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with warnings.catch_warnings():
+            # the paper-t5 box reaches past Eqs. 11-15 by design; the warning would repeat per chunk
+            warnings.filterwarnings("ignore", message="coefficients outside the study's bounds")
+            e, g_b, g_c = ev.energy_and_grad(x[:, :j], x[:, j:])
+        if bar is not None:
+            bar.update()
+        return e, np.concatenate([g_b, g_c], axis=1)
+
+    return gradient_sensitivity(
+        value_and_grad,
+        lower,
+        upper,
+        n,
+        names=VARIABLE_NAMES,
+        method=method,
+        seed=seed,
+        chunk_size=chunk,
+        scale=VARIABLE_SCALE,
+        keep_samples=True,
+    )
+
+
+def gradient_confidence(
+    result: GradientResult,
+    *,
+    n_bootstrap: int = 100,
+    confidence: float = 0.95,
+    seed: int = 1,
+) -> dict[str, Any]:
+    """Bootstrap confidence intervals of mean |df/dx_i| and of the DGSM bound on S_Ti.
+
+    Rows of the kept samples are resampled; the half-width is z * std of the bootstrap estimates
+    (the convention of the Sobol' CIs). Needs a result with samples (`keep_samples=True`).
+    Returns JSON-ready lists: `raw_mean_abs_ci`, `scaled_mean_abs_ci` (or None) and
+    `total_index_bound_ci`, each (d, 2) as (low, high).
+    """
+    if result.gradients is None or result.values is None:
+        raise ValueError("gradient_confidence needs a GradientResult with samples (keep_samples)")
+    if n_bootstrap < 2:
+        raise ValueError(f"n_bootstrap must be >= 2; got {n_bootstrap}")
+    g, v = result.gradients, result.values
+    n = v.shape[0]
+    width2 = (result.upper - result.lower) ** 2
+    rng = np.random.default_rng(seed)
+    mean_abs = np.empty((n_bootstrap, g.shape[1]))
+    bound = np.empty_like(mean_abs)
+    for k in range(n_bootstrap):
+        rows = rng.integers(n, size=n)
+        gk = g[rows]
+        mean_abs[k] = np.abs(gk).mean(axis=0)
+        var = np.var(v[rows], ddof=1)
+        bound[k] = (gk**2).mean(axis=0) * width2 / (math.pi**2 * var) if var > 0 else np.inf
+    z = float(norm.ppf(0.5 + confidence / 2.0))
+
+    def interval(estimate: np.ndarray, samples: np.ndarray) -> np.ndarray:
+        half = z * samples.std(axis=0, ddof=1)
+        return np.stack([estimate - half, estimate + half], axis=1)
+
+    raw = interval(result.raw.mean_abs, mean_abs)
+    return {
+        "confidence": float(confidence),
+        "n_bootstrap": int(n_bootstrap),
+        "raw_mean_abs_ci": raw.tolist(),
+        "scaled_mean_abs_ci": None
+        if result.scale is None
+        else (raw / result.scale[:, None]).tolist(),
+        "total_index_bound_ci": interval(result.total_index_bound, bound).tolist(),
+    }
+
+
+# ---- energy: Sobol' indices ------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EnergySobolResult(SobolResult):
+    """A `SobolResult` of the energy with the constraints of the sample reported beside it.
+
+    Extra attributes:
+        preset: the formulation preset whose box was sampled.
+        constraints: JSON-ready dict: `n_points` (all N (d + 2) evaluated points, each uniform on
+            the box), the fraction of points within the torque, velocity and arrival limits and
+            within all three (`feasible_fraction`), and per joint the fraction violating each limit
+            (`violation_fraction_per_joint`), plus the energy's min / mean / max over the points (J).
+    """
+
+    preset: str = "paper"
+    constraints: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**super().to_dict(), "preset": self.preset, "constraints": self.constraints}
+
+
+def _evaluate_reports(ev, points: np.ndarray, bar: ProgressBar | None) -> dict[str, np.ndarray]:
+    """`ev.evaluate` over points (n, 14), one chunk per call (all calls of one shape)."""
+    j = params.N_JOINTS
+    parts: list[Any] = []
+    for chunk, n_valid in padded_chunks(points, int(ev.chunk_size)):
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="coefficients outside the study's bounds")
+            report = ev.evaluate(chunk[:, :j], chunk[:, j:])
+        parts.append([np.asarray(x)[:n_valid] for x in report])
+        if bar is not None:
+            bar.update()
+    return {name: np.concatenate([p[k] for p in parts]) for k, name in enumerate(report._fields)}
+
+
+def _constraint_summary(reports: dict[str, np.ndarray]) -> dict[str, Any]:
+    torque = reports["peak_abs_torque_Nm"] <= np.array(params.TORQUE_LIMIT_NM)
+    velocity = reports["peak_abs_velocity_rad_s"] <= np.array(params.VELOCITY_LIMIT_RAD_S)
+    arrival = reports["arrival_error_deg"] <= params.ARRIVAL_TOLERANCE_DEG
+    ok = {
+        "torque": reports["torque_limit_ok"],
+        "velocity": reports["velocity_limit_ok"],
+        "arrival": reports["arrival_ok"],
+    }
+    ok["all"] = ok["torque"] & ok["velocity"] & ok["arrival"]
+    energy = reports["energy_J"]
+    return {
+        "n_points": int(energy.shape[0]),
+        "feasible_fraction": {k: float(np.mean(v)) for k, v in ok.items()},
+        "violation_fraction_per_joint": {
+            "joints": list(params.JOINT_NAMES),
+            "torque": (1.0 - torque.mean(axis=0)).tolist(),
+            "velocity": (1.0 - velocity.mean(axis=0)).tolist(),
+            "arrival": (1.0 - arrival.mean(axis=0)).tolist(),
+        },
+        "limits": {
+            "torque_Nm": list(params.TORQUE_LIMIT_NM),
+            "velocity_rad_s": list(params.VELOCITY_LIMIT_RAD_S),
+            "arrival_deg": params.ARRIVAL_TOLERANCE_DEG,
+        },
+        "energy_J": {
+            "min": float(energy.min()),
+            "mean": float(energy.mean()),
+            "max": float(energy.max()),
+        },
+    }
+
+
+def energy_sobol(
+    preset: str,
+    n: int,
+    *,
+    seed: int = 0,
+    n_bootstrap: int = 100,
+    evaluator=None,
+    confidence: float = 0.95,
+    bootstrap_seed: int = 1,
+    progress: bool = False,
+) -> EnergySobolResult:
+    """First-order (Saltelli 2010) and total (Jansen) Sobol' indices of the energy over a box.
+
+    Args:
+        preset: 'paper', 'paper-t5' or 'strict' (the box of `params.box_bounds`).
+        n: base sample size N >= 2 (a power of 2 recommended); N (14 + 2) evaluations.
+        seed: seed of the scrambled Sobol' design.
+        n_bootstrap, confidence, bootstrap_seed: the bootstrap CIs (see `sobol_analyze`).
+        evaluator: an `Evaluator` (default as in :func:`energy_gradient_sensitivity`); its
+            `chunk_size` sets the points per compiled call.
+        progress: draw a progress bar on stderr.
+
+    Returns:
+        An :class:`EnergySobolResult` (a `SobolResult` over B1..B7, C1..C7 plus the constraints).
+    """
+    lower, upper = energy_box(preset)
+    design = sobol_design(seed, lower, upper, n)
+    ev = evaluator if evaluator is not None else _default_evaluator()
+    points = design.points()
+    n_chunks = -(-points.shape[0] // min(int(ev.chunk_size), points.shape[0]))
+    bar = ProgressBar(n_chunks, "E(x)") if progress else None
+    reports = _evaluate_reports(ev, points, bar)
+    f_a, f_b, f_ab = design.split(reports["energy_J"])
+    base = sobol_analyze(
+        f_a,
+        f_b,
+        f_ab,
+        names=VARIABLE_NAMES,
+        n_bootstrap=n_bootstrap,
+        confidence=confidence,
+        seed=bootstrap_seed,
+    )
+    fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(SobolResult)}
+    return EnergySobolResult(**fields, preset=preset, constraints=_constraint_summary(reports))
+
+
+# ---- rankings and the study's claims ---------------------------------------------------------
+
+
+def ranking(names: Sequence[str], values: Any) -> list[str]:
+    """Names sorted by decreasing value."""
+    v = np.asarray(values, dtype=np.float64)
+    return [names[i] for i in np.argsort(-v, kind="stable")]
+
+
+def study_claims(names: Sequence[str], values: Any, ci: Any | None = None) -> dict[str, Any]:
+    """Whether the study's sensitivity claims hold for one per-variable measure (14 values).
+
+    Claims (SPEC §5): (1) dE/dB dominates dE/dC: the B's carry more than half of the measure
+    (negative estimates, possible for first-order Sobol' indices, count as 0); also reported:
+    whether every B exceeds every C. (2) B1 and B2 (S0, S1) dominate: they are the top two of all
+    14. With `ci` ((14, 2) as (low, high)) it also says whether the top two are separated from the
+    third by their intervals (lower end of the second > upper end of the third).
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (len(VARIABLE_NAMES),) or tuple(names) != VARIABLE_NAMES:
+        raise ValueError(f"study_claims needs the 14 variables {VARIABLE_NAMES}; got {names}")
+    j = params.N_JOINTS
+    pos = np.clip(v, 0.0, None)
+    total = pos.sum()
+    order = np.argsort(-v, kind="stable")
+    top_two = [names[i] for i in order[:2]]
+    out: dict[str, Any] = {
+        "b_share": float(pos[:j].sum() / total) if total > 0 else float("nan"),
+        "b_dominates_c": bool(pos[:j].sum() > pos[j:].sum()),
+        "every_b_above_every_c": bool(v[:j].min() > v[j:].max()),
+        "top_two": top_two,
+        "b1_b2_dominate": set(top_two) == {"B1", "B2"},
+        "rank_of_b1": int(np.flatnonzero(order == 0)[0]) + 1,
+        "rank_of_b2": int(np.flatnonzero(order == 1)[0]) + 1,
+    }
+    if ci is not None:
+        c = np.asarray(ci, dtype=np.float64)
+        out["top_two_separated_by_ci"] = bool(c[order[1], 0] > c[order[2], 1])
+    return out
+
+
+# ---- the command -----------------------------------------------------------------------------
+
+
+def _sample_count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected an integer base sample size N >= 2, got {text!r}"
+        ) from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected an integer N >= 2, got {value}")
+    return value
+
+
+def add_parser(subparsers, common: Callable[[argparse.ArgumentParser], None]):
+    """Register `baxter-jax sensitivity` on the CLI's subparsers; returns its parser."""
+    p = subparsers.add_parser(
+        "sensitivity",
+        help="global sensitivity of the energy: exact-gradient DGSM or Sobol' indices",
+        description=(
+            "Global sensitivity of the trajectory energy E over a preset's box of the 14 variables "
+            "B1..B7, C1..C7: exact-gradient statistics and DGSM (--method gradient, N gradient "
+            "evaluations) or first-order and total Sobol' indices with bootstrap CIs "
+            "(--method sobol, N (d + 2) evaluations). --function ishigami is a self-check."
+        ),
+    )
+    common(p)
+    p.add_argument("--method", choices=METHODS, required=True, help="gradient (DGSM) or sobol")
+    p.add_argument(
+        "--samples",
+        type=_sample_count,
+        required=True,
+        metavar="N",
+        help="base sample size N (a power of 2 recommended); Sobol' costs N (d + 2) evaluations",
+    )
+    p.add_argument(
+        "--preset",
+        choices=PRESETS,
+        default=None,
+        help="the box of the variables (default paper; energy only)",
+    )
+    p.add_argument(
+        "--function", choices=FUNCTIONS, default="energy", help="energy (default) or ishigami"
+    )
+    p.add_argument(
+        "--sampling",
+        choices=SAMPLINGS,
+        default="sobol",
+        help="points of --method gradient: scrambled Sobol' (default) or uniform (the study's)",
+    )
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="rnea",
+        help="inverse dynamics of the energy: rnea (fast, default), mjx (the reference) or lagrange",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the sample (default 0)")
+    p.add_argument(
+        "--n-bootstrap",
+        type=_sample_count,
+        default=100,
+        metavar="K",
+        help="bootstrap resamples of the 95 %% CIs (default 100)",
+    )
+    p.add_argument(
+        "--out", metavar="DIR", help="write results.json, results.csv, config.json, PNGs"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return p
+
+
+def build_record(args: argparse.Namespace, result, evaluator, wall_s: float) -> dict[str, Any]:
+    """The JSON object of a run: the result, CIs, rankings and (energy) the study's claims."""
+    energy = args.function == "energy"
+    names = list(result.names)
+    if args.method == "sobol":
+        rec = {**result.to_dict(), "function": args.function, "method": "sobol"}
+        measures = {"first_order": result.first_order, "total": result.total}
+        cis = {"first_order": result.first_order_ci, "total": result.total_ci}
+        if not energy:
+            s1, st = ishigami_indices()
+            rec["analytic"] = {"first_order": s1.tolist(), "total": st.tolist()}
+            rec["max_abs_error"] = float(
+                max(np.abs(result.first_order - s1).max(), np.abs(result.total - st).max())
+            )
+    else:
+        rec = {
+            **result.to_dict(),
+            "function": args.function,
+            "method": "gradient",
+            "estimator": "dgsm",
+            "n_evaluations": int(result.n_samples),
+        }
+        ci = gradient_confidence(result, n_bootstrap=args.n_bootstrap, seed=args.seed + 1)
+        rec["ci"] = ci
+        measures = {"raw_mean_abs": result.raw.mean_abs}
+        cis = {"raw_mean_abs": np.array(ci["raw_mean_abs_ci"])}
+        if result.scaled is not None:
+            measures["scaled_mean_abs"] = result.scaled.mean_abs
+            cis["scaled_mean_abs"] = np.array(ci["scaled_mean_abs_ci"])
+        measures["total_index_bound"] = result.total_index_bound
+        cis["total_index_bound"] = np.array(ci["total_index_bound_ci"])
+        if energy:
+            rec["units"] = {
+                "raw": "J per unit of B_i or C_i",
+                "scaled": "J per unit of B_i * 1e4 or C_i * 1e2",
+            }
+        else:
+            rec["analytic"] = {"dgsm": ishigami_dgsm().tolist()}
+    rec["rankings"] = {k: ranking(names, v) for k, v in measures.items()}
+    if energy:
+        rec["preset"] = args.preset
+        rec["joints"] = list(params.JOINT_NAMES)
+        rec["claims"] = {k: study_claims(names, v, cis[k]) for k, v in measures.items()}
+        rec["evaluator"] = {
+            "backend": evaluator.backend,
+            "dtype": evaluator.dtype,
+            "t_final_s": evaluator.task.t_final_s,
+            "n_samples": evaluator.task.n_samples,
+            "spring_stiffness_N_m": evaluator.arm.spring_stiffness,
+            "energy_measure": evaluator.energy_measure,
+        }
+    rec["wall_s"] = wall_s
+    rec["evaluations_per_s"] = rec["n_evaluations"] / wall_s if wall_s > 0 else None
+    return rec
+
+
+def _csv_rows(rec: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
+    names = rec["names"]
+    if rec["method"] == "sobol":
+        header = ["variable", "S1", "S1_conf", "S1_low", "S1_high"]
+        header += ["ST", "ST_conf", "ST_low", "ST_high"]
+        rows = [
+            [
+                name,
+                rec["first_order"][i],
+                rec["first_order_conf"][i],
+                *rec["first_order_ci"][i],
+                rec["total"][i],
+                rec["total_conf"][i],
+                *rec["total_ci"][i],
+            ]
+            for i, name in enumerate(names)
+        ]
+        return header, rows
+    levels = rec["raw"]["quantile_levels"]
+    stats = [("raw", rec["raw"])] + ([("scaled", rec["scaled"])] if rec["scaled"] else [])
+    header = ["variable"]
+    for tag, _ in stats:
+        header += [f"{tag}_{k}" for k in ("mean", "mean_abs", "mean_abs_low", "mean_abs_high")]
+        header += [f"{tag}_std"] + [f"{tag}_q{round(100 * lv):02d}" for lv in levels]
+    header += ["dgsm", "dgsm_stderr", "total_index_bound", "bound_low", "bound_high"]
+    rows = []
+    for i, name in enumerate(names):
+        row: list[Any] = [name]
+        for tag, s in stats:
+            low, high = rec["ci"][f"{tag}_mean_abs_ci"][i]
+            row += [s["mean"][i], s["mean_abs"][i], low, high, s["std"][i]]
+            row += [q[i] for q in s["quantiles"]]
+        row += [rec["dgsm"][i], rec["dgsm_stderr"][i], rec["total_index_bound"][i]]
+        row += rec["ci"]["total_index_bound_ci"][i]
+        rows.append(row)
+    return header, rows
+
+
+def write_outputs(
+    out_dir: str | Path, rec: dict[str, Any], result, config: dict[str, Any]
+) -> list[Path]:
+    """Write results.json, results.csv, config.json and the PNG plots into out_dir."""
+    from .sensitivity.plots import plot_gradient_sensitivity, plot_sobol
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "results.json", out / "results.csv", out / "config.json"]
+    written[0].write_text(json.dumps(rec, indent=2) + "\n")
+    header, rows = _csv_rows(rec)
+    with written[1].open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
+    written[2].write_text(json.dumps(config, indent=2) + "\n")
+    energy = rec["function"] == "energy"
+    where = f"'{rec['preset']}' box" if energy else "Ishigami, [-pi, pi]^3"
+    if rec["method"] == "sobol":
+        written.append(
+            plot_sobol(
+                result,
+                out / "sobol.png",
+                title=f"Sobol' indices of {'E' if energy else 'f'} ({where}, N = "
+                f"{result.n_base}, {result.n_evaluations} evaluations)",
+            )
+        )
+        return written
+    if not energy:
+        written.append(plot_gradient_sensitivity(result, out / "gradient.png", ylabels="df/dx_i"))
+        return written
+    j = params.N_JOINTS
+    panels = [range(j), range(j, 2 * j)]
+    titles = ["B (all joints)", "C (all joints)"]
+    subtitle = f"{where}, N = {result.n_samples} {result.method} points"
+    written.append(
+        plot_gradient_sensitivity(
+            result,
+            out / "gradient_raw.png",
+            panels=panels,
+            panel_titles=titles,
+            ylabels=["dE/dB_i (J per unit of B_i)", "dE/dC_i (J per unit of C_i)"],
+            title=f"Exact gradient of E, raw variables ({subtitle})",
+        )
+    )
+    written.append(
+        plot_gradient_sensitivity(
+            result,
+            out / "gradient_scaled.png",
+            panels=panels,
+            panel_titles=titles,
+            ylabels=["dE/d(1e4 B_i) (J per unit)", "dE/d(1e2 C_i) (J per unit)"],
+            scaled=True,
+            title=f"Exact gradient of E, scaled variables u = 1e4 B, 1e2 C ({subtitle})",
+        )
+    )
+    return written
+
+
+def _label(name: str) -> str:
+    """'B1 (s0)' for the energy's variables, the name otherwise."""
+    if name in VARIABLE_NAMES:
+        return f"{name} ({params.JOINT_NAMES[(VARIABLE_NAMES.index(name)) % params.N_JOINTS]})"
+    return name
+
+
+def _pm(value: float, low: float, high: float) -> str:
+    return f"{value:.4g} [{low:.4g}, {high:.4g}]"
+
+
+_MEASURE_TITLES = {
+    "first_order": "first-order S_i",
+    "total": "total S_Ti",
+    "raw_mean_abs": "mean |dE/dx_i|, raw (J per unit of B_i, C_i)",
+    "scaled_mean_abs": "mean |dE/du_i|, scaled u = 1e4 B, 1e2 C (J per unit)",
+    "total_index_bound": "DGSM bound on S_Ti (scale-free)",
+}
+_GENERIC_TITLES = {**_MEASURE_TITLES, "raw_mean_abs": "mean |df/dx_i|"}
+
+
+def _summary(rec: dict[str, Any]) -> str:
+    """The text summary: a table, the rankings with CIs and (energy) the study's claims."""
+    energy = rec["function"] == "energy"
+    titles = _MEASURE_TITLES if energy else _GENERIC_TITLES
+    names = rec["names"]
+    pct = round(100 * (rec["confidence"] if rec["method"] == "sobol" else rec["ci"]["confidence"]))
+    lines = []
+    what = f"energy E over the '{rec['preset']}' box" if energy else "Ishigami (a = 7, b = 0.1)"
+    if rec["method"] == "sobol":
+        lines.append(
+            f"Sobol' indices of {what}: N = {rec['n_base']}, {rec['n_evaluations']} evaluations "
+            f"in {rec['wall_s']:.1f} s; {pct} % bootstrap CIs ({rec['n_bootstrap']} resamples)"
+        )
+        lines.append(f"output mean {rec['output_mean']:.6g}, variance {rec['output_variance']:.6g}")
+        values = {"first_order": rec["first_order"], "total": rec["total"]}
+        cis = {"first_order": rec["first_order_ci"], "total": rec["total_ci"]}
+    else:
+        lines.append(
+            f"Exact-gradient sensitivity of {what}: N = {rec['n_samples']} {rec['sampling']} "
+            f"points in {rec['wall_s']:.1f} s; {pct} % bootstrap CIs"
+        )
+        lines.append(f"output mean {rec['output_mean']:.6g}, variance {rec['output_variance']:.6g}")
+        values = {k: rec[k]["mean_abs"] for k in ("raw", "scaled") if rec[k] is not None}
+        values = {f"{k}_mean_abs": v for k, v in values.items()}
+        values["total_index_bound"] = rec["total_index_bound"]
+        cis = {k: rec["ci"][f"{k}_ci"] for k in values}
+        d = "dE/dx" if energy else "df/dx"
+        lines.append(
+            f"{'variable':<10}{'mean ' + d:>13}{'std':>12}" + "".join(f"{k:>20}" for k in values)
+        )
+        for i, name in enumerate(names):
+            lines.append(
+                f"{_label(name):<10}{rec['raw']['mean'][i]:>13.4g}{rec['raw']['std'][i]:>12.4g}"
+                + "".join(f"{values[k][i]:>20.4g}" for k in values)
+            )
+    for key in values:
+        order = np.argsort(-np.asarray(values[key]), kind="stable")
+        ranked = ", ".join(f"{_label(names[i])} {_pm(values[key][i], *cis[key][i])}" for i in order)
+        lines.append(f"ranking by {titles[key]}: {ranked}")
+    if not energy and "max_abs_error" in rec:
+        a = rec["analytic"]
+        lines.append(
+            f"analytic S_i = {np.round(a['first_order'], 4).tolist()}, S_Ti = "
+            f"{np.round(a['total'], 4).tolist()}; largest deviation {rec['max_abs_error']:.4f}"
+        )
+    if not energy and "max_abs_error" not in rec:
+        lines.append(
+            f"analytic DGSM nu_i = {np.round(rec['analytic']['dgsm'], 4).tolist()}; "
+            f"estimated {np.round(rec['dgsm'], 4).tolist()}"
+        )
+    if energy:
+        c = rec.get("constraints")
+        if c:
+            f = c["feasible_fraction"]
+            lines.append(
+                f"constraints over the {c['n_points']} points (not part of E): within torque limits "
+                f"{100 * f['torque']:.1f} %, velocity {100 * f['velocity']:.1f} %, arrival "
+                f"{100 * f['arrival']:.1f} %, all three {100 * f['all']:.1f} %; E from "
+                f"{c['energy_J']['min']:.3f} to {c['energy_J']['max']:.3f} J"
+            )
+        lines.append(
+            "the study's claims (SPEC §5: dE/dB dominates dE/dC; B1, B2 (s0, s1) dominate), "
+            "by measure:"
+        )
+        yes = lambda flag: "holds" if flag else "does NOT hold"
+        for key, cl in rec["claims"].items():
+            sep = cl.get("top_two_separated_by_ci")
+            lines.append(
+                f"  {titles[key]}: B's dominate C's {yes(cl['b_dominates_c'])} "
+                f"(B share {100 * cl['b_share']:.1f} %, every B above every C: "
+                f"{'yes' if cl['every_b_above_every_c'] else 'no'}); B1, B2 dominate "
+                f"{yes(cl['b1_b2_dominate'])} (top two {', '.join(cl['top_two'])}; B1 rank "
+                f"{cl['rank_of_b1']}, B2 rank {cl['rank_of_b2']}"
+                + ("" if sep is None else f"; top two separated from the third by CIs: {sep}")
+                + ")"
+            )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `baxter-jax sensitivity` (after the CLI has set up JAX's device and precision)."""
+    from .info import run_info
+
+    _check_choice(args.method, METHODS, "method")
+    _check_choice(args.function, FUNCTIONS, "function")
+    _check_choice(args.sampling, SAMPLINGS, "sampling")
+    if args.function == "ishigami" and args.preset is not None:
+        raise ValueError("--preset applies to --function energy only (ishigami is on [-pi, pi]^3)")
+    if args.function == "energy":
+        args.preset = args.preset or "paper"
+        _check_choice(args.preset, PRESETS, "preset")
+    if args.samples < 2:
+        raise ValueError(f"--samples must be an integer N >= 2, got {args.samples}")
+
+    evaluator = None
+    start = time.perf_counter()
+    if args.function == "energy":
+        evaluator = _default_evaluator(args.backend)
+        if args.method == "gradient":
+            result = energy_gradient_sensitivity(
+                args.preset,
+                args.samples,
+                seed=args.seed,
+                method=args.sampling,
+                evaluator=evaluator,
+                progress=True,
+            )
+        else:
+            result = energy_sobol(
+                args.preset,
+                args.samples,
+                seed=args.seed,
+                n_bootstrap=args.n_bootstrap,
+                evaluator=evaluator,
+                progress=True,
+            )
+    elif args.method == "gradient":
+        result = gradient_sensitivity(
+            ishigami,
+            ISHIGAMI_LOWER,
+            ISHIGAMI_UPPER,
+            args.samples,
+            scalar=True,
+            names=ISHIGAMI_NAMES,
+            method=args.sampling,
+            seed=args.seed,
+            keep_samples=True,
+        )
+    else:
+        result = sobol_indices(
+            ishigami,
+            ISHIGAMI_LOWER,
+            ISHIGAMI_UPPER,
+            args.samples,
+            names=ISHIGAMI_NAMES,
+            seed=args.seed,
+            n_bootstrap=args.n_bootstrap,
+        )
+    wall_s = time.perf_counter() - start
+    rec = build_record(args, result, evaluator, wall_s)
+    if args.out:
+        options = {k: v for k, v in vars(args).items() if k not in ("handler",) and not callable(v)}
+        config = {"options": options, "evaluator": rec.get("evaluator"), **run_info()}
+        write_outputs(args.out, rec, result, config)
+    if args.json:
+        print(json.dumps(rec))
+        return 0
+    print(_summary(rec))
+    if args.out:
+        print(f"results written to {args.out}")
+    return 0
