@@ -3,6 +3,7 @@ convergence in the sample count, float32 vs float64, constraint flags, batching 
 
 import subprocess
 import sys
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -133,8 +134,11 @@ def test_velocity_limit_flag():
     """B = 0.025, C = 4.1 moves S0 faster than 1.5 rad/s; finite differences of q confirm it."""
     ev = Evaluator(Task(n_samples=4801), dtype="float64")
     B, C = np.full(7, 0.025), np.full(7, 4.1)
-    r = ev.evaluate(B, C)
-    q = ev.trajectory(B, C)["q_rad"]
+    with pytest.warns(UserWarning, match="outside the study's bounds"):
+        r = ev.evaluate(B, C)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        q = ev.trajectory(B, C)["q_rad"]
     fd_peak = np.abs(np.diff(q, axis=0)).max(axis=0) / (12.0 / 4800)
     np.testing.assert_allclose(r.peak_abs_velocity_rad_s, fd_peak, rtol=1e-4)
     assert fd_peak[0] > params.VELOCITY_LIMIT_RAD_S[0] and not r.velocity_limit_ok
