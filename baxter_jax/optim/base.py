@@ -15,6 +15,9 @@ Every optimizer module (:mod:`.ga`, :mod:`.cmaes`, :mod:`.multistart`) has the s
 * ``make(problem, config) -> Optimizer``: the same functions with the problem and config bound,
   which is what :func:`run` drives.
 
+Every jitted function that traces ``problem.fun`` is compiled with ``problem.compiler_options``
+(see :func:`problem_jit`): MJX on XLA:CPU needs its fusion pass disabled, per compiled function.
+
 States are frozen dataclass pytrees of arrays (``state.replace(...)``), saved bit-exactly with
 :func:`save_state` / :func:`load_state`. A NaN objective value is stored as +inf everywhere, so
 it can never be the best.
@@ -26,6 +29,8 @@ C*1e2); the objective always receives original variables ``x = z / scale``.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import json
 import math
 import os
@@ -46,6 +51,7 @@ __all__ = [
     "RunOutput",
     "from_dict",
     "load_state",
+    "problem_jit",
     "pytree_dataclass",
     "reflect_into_box",
     "run",
@@ -97,7 +103,36 @@ def split_config(config: Any, dynamic: Sequence[str]) -> tuple[Any, dict[str, ja
     return static, hyper
 
 
-@partial(jax.jit, static_argnames=("problem",))
+def problem_jit(
+    fun: Callable[..., Any] | None = None, *, static_argnames: Sequence[str] = ("problem", "config")
+) -> Any:
+    """``jax.jit`` with ``static_argnames`` whose XLA options come from the ``problem`` argument.
+
+    ``jax.jit`` fixes compiler options when it wraps a function, while a module-level step serves
+    many problems; so one jitted version is kept per distinct ``problem.compiler_options``. Use as
+    ``@problem_jit`` or ``@problem_jit(static_argnames=("problem",))``; ``problem`` may be passed
+    by position or by keyword.
+    """
+    if fun is None:
+        return partial(problem_jit, static_argnames=static_argnames)
+    signature = inspect.signature(fun)
+    jitted: dict[tuple[tuple[str, Any], ...], Callable[..., Any]] = {}
+
+    @functools.wraps(fun)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        bound = signature.bind(*args, **kwargs)
+        options = bound.arguments["problem"].compiler_options
+        key = tuple(sorted(options.items())) if options else ()
+        if key not in jitted:
+            jitted[key] = jax.jit(
+                fun, static_argnames=tuple(static_argnames), compiler_options=dict(key) or None
+            )
+        return jitted[key](*bound.args, **bound.kwargs)
+
+    return wrapper
+
+
+@problem_jit(static_argnames=("problem",))
 def evaluate_scaled(z: jax.Array, problem: BoxProblem) -> jax.Array:
     """Jitted :meth:`BoxProblem.eval_scaled` (compiled once per problem and batch shape)."""
     return problem.eval_scaled(z)
@@ -152,6 +187,8 @@ class BoxProblem:
             variables; if absent, gradient methods use ``jax.value_and_grad`` of ``sum(fun)``.
         scale: optional (d,) positive factors; optimizers work on ``z = x * scale``.
         names: optional names of the d variables.
+        compiler_options: optional XLA compiler options for every jitted optimizer function
+            that traces ``fun`` (e.g. :func:`baxter_jax.cpu_compiler_options` for MJX on CPU).
 
     Hashing is by identity, so a problem can be a static argument of ``jax.jit``.
     """
@@ -162,6 +199,7 @@ class BoxProblem:
     value_and_grad: BatchValueAndGrad | None = None
     scale: np.ndarray | None = None
     names: tuple[str, ...] = ()
+    compiler_options: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
         lower = np.array(self.lower, dtype=np.float64)
@@ -192,12 +230,18 @@ class BoxProblem:
         names = tuple(self.names)
         if names and len(names) != lower.size:
             raise ValueError(f"names must have {lower.size} entries, got {len(names)}")
+        options = self.compiler_options
+        if options is not None and not (
+            isinstance(options, Mapping) and all(isinstance(k, str) for k in options)
+        ):
+            raise TypeError(f"compiler_options must be a mapping with str keys, got {options!r}")
         for arr in (lower, upper, scale):
             arr.setflags(write=False)
         object.__setattr__(self, "lower", lower)
         object.__setattr__(self, "upper", upper)
         object.__setattr__(self, "scale", scale)
         object.__setattr__(self, "names", names)
+        object.__setattr__(self, "compiler_options", dict(options) if options else None)
 
     @property
     def dim(self) -> int:

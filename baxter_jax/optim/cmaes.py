@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -46,6 +45,7 @@ from .base import (
     as_raw_key,
     check_range,
     from_dict,
+    problem_jit,
     pytree_dataclass,
     split_config,
 )
@@ -340,7 +340,7 @@ def _generation(
     )
 
 
-@partial(jax.jit, static_argnames=("problem", "config"))
+@problem_jit
 def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
     return jax.lax.cond(
         state.stop_code != RUNNING,

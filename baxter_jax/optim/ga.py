@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from functools import partial
 from typing import Any
 
 import jax
@@ -55,6 +54,7 @@ from .base import (
     check_range,
     evaluate_scaled,
     from_dict,
+    problem_jit,
     pytree_dataclass,
     reflect_into_box,
     split_config,
@@ -343,7 +343,7 @@ def _generation(
     )
 
 
-@partial(jax.jit, static_argnames=("problem", "config"))
+@problem_jit
 def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
     return jax.lax.cond(
         state.stop_code != RUNNING,

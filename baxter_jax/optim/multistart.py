@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from functools import partial
 from typing import Any
 
 import jax
@@ -58,6 +57,7 @@ from .base import (
     check_range,
     evaluate_scaled,
     from_dict,
+    problem_jit,
     pytree_dataclass,
     split_config,
 )
@@ -295,7 +295,7 @@ def _split(config: Config) -> tuple[Config, dict[str, jax.Array]]:
     return split_config(config, DYNAMIC)
 
 
-@partial(jax.jit, static_argnames=("problem", "config"))
+@problem_jit
 def _start(
     x: jax.Array, f: jax.Array, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config
 ) -> dict[str, Any]:
@@ -486,7 +486,7 @@ def _block(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, confi
     )
 
 
-@partial(jax.jit, static_argnames=("problem", "config"))
+@problem_jit
 def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
     return jax.lax.cond(
         state.stop_code != 0, lambda s: s, lambda s: _block(s, hyper, problem, config), state

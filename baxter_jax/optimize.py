@@ -1,0 +1,715 @@
+"""The experiment runner for one optimization, and the `baxter-jax optimize` command.
+
+``optimize(method, preset, seed, budget)`` builds the energy problem of a preset
+(:func:`baxter_jax.problem.make_problem`), drives :func:`baxter_jax.optim.run` for ``ga``,
+``cmaes`` or ``multistart`` with a progress bar on stderr, checkpoints the optimizer state, and
+writes to its folder:
+
+- ``config.json``: the run's identity (method, preset, seed, budget, effective optimizer config,
+  model/numerics settings, penalty weight), which a resume must match, and the provenance
+  (versions, device, command) of every part of the run;
+- ``history.csv``: ``step, best_energy_J, mean_energy_J, evaluations, gradient_evaluations,
+  wall_s`` per generation (GA, CMA-ES) or per block of ``iterations_per_step`` iterations
+  (multistart); under ``strict`` the energies are the penalized objective, which equals the
+  energy at feasible points; ``mean`` is over the population / the local-search lanes;
+- ``best.json``: the best point (B, C), its energy, the full ``evaluate --json`` report,
+  ``feasible_strict``, evaluations, wall time and the reference energies (nominal, Table 5);
+- ``minima.json`` (multistart): the distinct local minima, best first;
+- ``checkpoint/``: the optimizer state and history (saved every ``checkpoint_every`` steps and at
+  the end) and the wall time spent so far; ``resume_dir`` continues from it, bit-identically to
+  an uninterrupted run with the same seed (``wall_s`` adds up the parts).
+
+Budgets. Defaults (``budget=None``): GA with the study's settings (population 200 in 4
+sub-populations, 140 generations, migration every 20: 200 x 141 = 28 200 evaluations with the
+initial population); CMA-ES with lambda = 64 for 440 generations (28 160 evaluations);
+multistart with 1 024 trial points, 32 local searches of at most 200 iterations (about 20 000
+evaluations plus gradients; it usually converges earlier). ``budget=N`` is a cap on evaluations
+(a gradient counts as one evaluation): it sets the GA's and CMA-ES's ``max_generations`` to the
+most generations that fit in N (unless ``max_generations`` is given in ``options``; the GA's
+mutation schedule then ends at the budget) and stops a run after the first step at which the
+count reaches N (GA and CMA-ES never exceed N; multistart may exceed it by one step).
+``max_steps`` only stops the run early, as a kill would, without changing the algorithm: resume
+the folder later to finish it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import functools
+import inspect
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from typing import IO, Any
+
+import jax
+import numpy as np
+
+from . import params
+from .energy import Evaluator, Task, bounds_violations
+from .info import run_info
+from .optim import base, cmaes, ga, multistart
+from .problem import PRESETS, VARIABLE_NAMES, Formulation, make_problem
+
+__all__ = [
+    "DEFAULT_OPTIONS",
+    "METHODS",
+    "ProgressBar",
+    "add_parser",
+    "evaluate_record",
+    "evaluator_for",
+    "optimize",
+    "run",
+]
+
+METHODS = {"ga": ga, "cmaes": cmaes, "multistart": multistart}
+# Runner defaults on top of each module's Config defaults (the GA's are the study's settings).
+DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
+    "ga": {},
+    "cmaes": {"population_size": 64, "max_generations": 440, "tolfun": 1e-6, "tolx": 1e-6},
+    "multistart": {
+        "n_starts": 32,
+        "n_sobol": 512,
+        "n_uniform": 512,
+        "max_iterations": 200,
+        "iterations_per_step": 5,
+    },
+}
+REFERENCE_SETS = ("nominal", "paper-ga", "paper-gs")
+CHECKPOINT = "checkpoint"
+HISTORY_COLUMNS = (
+    "step",
+    "best_energy_J",
+    "mean_energy_J",
+    "evaluations",
+    "gradient_evaluations",
+    "wall_s",
+)
+
+
+def evaluator_for(
+    backend: str | None = None,
+    dtype: str | None = None,
+    t_final_s: float = params.T_FINAL_S,
+    n_samples: int = params.N_SAMPLES,
+    spring_stiffness: float = params.SPRING_STIFFNESS_N_M,
+    energy_measure: str = "abs",
+) -> Evaluator:
+    """A cached :class:`Evaluator` (so repeated runs reuse its compiled functions and problems).
+
+    ``backend=None``: the Evaluator's default; ``dtype=None``: float64 if ``jax_enable_x64`` is
+    on, else float32.
+    """
+    if backend is None:
+        backend = inspect.signature(Evaluator).parameters["backend"].default
+    if dtype is None:
+        dtype = "float64" if jax.config.jax_enable_x64 else "float32"
+    return _evaluator(
+        backend, dtype, float(t_final_s), int(n_samples), float(spring_stiffness), energy_measure
+    )
+
+
+@functools.cache
+def _evaluator(
+    backend: str,
+    dtype: str,
+    t_final_s: float,
+    n_samples: int,
+    spring_stiffness: float,
+    energy_measure: str,
+) -> Evaluator:
+    return Evaluator(
+        Task(t_final_s=t_final_s, n_samples=n_samples),
+        params.ArmParams().replace(spring_stiffness=spring_stiffness),
+        backend=backend,
+        dtype=dtype,
+        energy_measure=energy_measure,
+    )
+
+
+_PROBLEMS: dict[tuple[int, Formulation], tuple[Evaluator, base.BoxProblem]] = {}
+
+
+def _problem(evaluator: Evaluator, formulation: Formulation) -> base.BoxProblem:
+    """One problem per (evaluator, formulation): jitted optimizer steps are cached per problem."""
+    key = (id(evaluator), formulation)
+    if key not in _PROBLEMS:
+        _PROBLEMS[key] = (evaluator, make_problem(formulation, evaluator))
+    return _PROBLEMS[key][1]
+
+
+def evaluator_settings(evaluator: Evaluator) -> dict[str, Any]:
+    """The settings of an evaluator that determine its numbers (the `evaluate --json` settings)."""
+    return {
+        "backend": evaluator.backend,
+        "dtype": evaluator.dtype,
+        "t_final_s": evaluator.task.t_final_s,
+        "n_samples": evaluator.task.n_samples,
+        "spring_stiffness_N_m": evaluator.arm.spring_stiffness,
+        "energy_measure": evaluator.energy_measure,
+    }
+
+
+def _evaluate_padded(evaluator: Evaluator, B: np.ndarray, C: np.ndarray):
+    """``evaluator.evaluate`` of (n, 7) rows, padded to a full chunk so one compile serves all n."""
+    n = B.shape[0]
+    pad = max(0, evaluator.chunk_size - n)
+    B = np.concatenate([B, np.repeat(B[-1:], pad, axis=0)])
+    C = np.concatenate([C, np.repeat(C[-1:], pad, axis=0)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # out-of-box points are reported in bounds_violations
+        report = evaluator.evaluate(B, C)
+    return type(report)(*(np.asarray(f)[:n] for f in report))
+
+
+def evaluate_record(
+    evaluator: Evaluator, B, C, name: str = "optimized", report=None
+) -> dict[str, Any]:
+    """The `baxter-jax evaluate --json` fields of one coefficient set (B, C each (7,))."""
+    B, C = np.asarray(B, np.float64), np.asarray(C, np.float64)
+    if report is None:
+        report = _evaluate_padded(evaluator, B[None], C[None])
+        report = type(report)(*(f[0] for f in report))
+    violations = bounds_violations(B, C)
+    return {
+        "coefficients": name,
+        "B": B.tolist(),
+        "C": C.tolist(),
+        "energy_J": float(report.energy_J),
+        "energy_per_joint_J": np.asarray(report.energy_per_joint_J).tolist(),
+        "peak_abs_torque_Nm": np.asarray(report.peak_abs_torque_Nm).tolist(),
+        "peak_abs_velocity_rad_s": np.asarray(report.peak_abs_velocity_rad_s).tolist(),
+        "arrival_error_deg": np.asarray(report.arrival_error_deg).tolist(),
+        "torque_limit_ok": bool(report.torque_limit_ok),
+        "velocity_limit_ok": bool(report.velocity_limit_ok),
+        "arrival_ok": bool(report.arrival_ok),
+        "within_paper_bounds": not violations,
+        "bounds_violations": violations,
+        "settings": evaluator_settings(evaluator),
+    }
+
+
+def _feasible(record: dict[str, Any]) -> bool:
+    return record["torque_limit_ok"] and record["velocity_limit_ok"] and record["arrival_ok"]
+
+
+class ProgressBar:
+    """A dependency-free progress line on stderr: step, bar, best value, evaluations, time.
+
+    On a terminal the line is redrawn in place; otherwise a line is written at most every
+    ``interval_s`` seconds (and for the last step).
+    """
+
+    def __init__(
+        self,
+        label: str,
+        total: int,
+        stream: IO[str] | None = None,
+        width: int = 20,
+        interval_s: float = 10.0,
+    ) -> None:
+        self.label, self.total, self.width = label, max(int(total), 1), width
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.interval_s = interval_s
+        self._last = -math.inf
+        self._pending: str | None = None
+
+    def update(self, step: int, best: float, evaluations: int, wall_s: float) -> None:
+        """Show the state after ``step`` of ``total`` steps."""
+        self._pending = self._line(step, best, evaluations, wall_s)
+        now = time.perf_counter()
+        if self.tty or step >= self.total or now - self._last >= self.interval_s:
+            self._last = now
+            self._write()
+
+    def close(self) -> None:
+        """Show the last state if it was held back, and end the line."""
+        if self._pending is not None:
+            self._write()
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+    def _line(self, step: int, best: float, evaluations: int, wall_s: float) -> str:
+        filled = min(self.width, round(self.width * step / self.total))
+        bar = "#" * filled + "-" * (self.width - filled)
+        return (
+            f"{self.label} {step}/{self.total} [{bar}] best {best:.6f} J  "
+            f"evals {evaluations}  {wall_s:.1f} s"
+        )
+
+    def _write(self) -> None:
+        self.stream.write(("\r" + self._pending) if self.tty else self._pending + "\n")
+        self.stream.flush()
+        self._pending = None
+
+
+def _json_normal(obj: Any) -> Any:
+    """obj as it reads back from JSON (tuples -> lists), for comparisons with a stored config."""
+    return json.loads(json.dumps(obj))
+
+
+def _write_json(path: str, obj: Any) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+def _write_history(path: str, history: dict[str, Any]) -> None:
+    keys = ("step", "best_f", "mean_f", "n_fev", "n_gev", "wall_s")
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(HISTORY_COLUMNS)
+        for row in zip(*(history[k] for k in keys)):
+            writer.writerow([repr(v) if isinstance(v, float) else v for v in row])
+    os.replace(tmp, path)
+
+
+def _optimizer_config(method: str, budget: int | None, options: dict[str, Any]) -> Any:
+    """The effective Config: runner defaults, then ``options``, then the budget's generations."""
+    module = METHODS[method]
+    merged = {**DEFAULT_OPTIONS[method], **options}
+    config = module.Config.from_dict(merged)
+    if budget is None:
+        return config
+    if method == "ga":
+        need = 2 * config.population_size
+        if budget < need:
+            raise ValueError(
+                f"budget {budget} is too small for the GA: the initial population and one "
+                f"generation take {need} evaluations (population_size {config.population_size})"
+            )
+        if "max_generations" not in options:
+            config = dataclasses.replace(
+                config, max_generations=budget // config.population_size - 1
+            )
+    elif method == "cmaes":
+        lam = cmaes.constants(len(VARIABLE_NAMES), config).lam
+        if budget < lam:
+            raise ValueError(
+                f"budget {budget} is too small for CMA-ES: one generation takes {lam} evaluations"
+            )
+        if "max_generations" not in options:
+            config = dataclasses.replace(config, max_generations=budget // lam)
+    else:
+        n_trial = config.n_sobol + config.n_uniform + (config.x0 is not None)
+        if budget <= n_trial:
+            raise ValueError(
+                f"budget {budget} is too small for the multistart: its {n_trial} trial points "
+                f"alone take {n_trial} evaluations"
+            )
+    return config
+
+
+def _total_steps(method: str, config: Any) -> int:
+    if method == "multistart":
+        return -(-config.max_iterations // config.iterations_per_step)
+    return config.max_generations
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None = None) -> None:
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not ok or value < low or (high is not None and value > high):
+        allowed = f"[{low}, {high}]" if high is not None else f">= {low}"
+        raise ValueError(f"{name} must be an integer {allowed}, got {value!r}")
+
+
+def optimize(
+    method: str,
+    preset: str = "paper",
+    seed: int = 0,
+    budget: int | None = None,
+    *,
+    options: dict[str, Any] | None = None,
+    evaluator: Evaluator | None = None,
+    penalty_weight_J: float | None = None,
+    max_steps: int | None = None,
+    out_dir: str | os.PathLike[str] | None = None,
+    resume_dir: str | os.PathLike[str] | None = None,
+    checkpoint_every: int = 10,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run one optimization of the energy problem; returns the ``best.json`` record.
+
+    Args:
+        method: 'ga', 'cmaes' or 'multistart'.
+        preset: 'paper', 'paper-t5' or 'strict' (see :mod:`baxter_jax.problem`).
+        seed: PRNG seed, integer in [0, 2**32 - 1]; the run is deterministic given it.
+        budget: cap on evaluations (gradients count as evaluations), or None for the method's
+            default budget (module docstring).
+        options: overrides of the method's Config fields (e.g. ``{"population_size": 40}``).
+        evaluator: model, task and numerics; default :func:`evaluator_for` () (1201 samples).
+        penalty_weight_J: strict penalty weight (default :data:`problem.PENALTY_WEIGHT_J`).
+        max_steps: stop after this many steps in total (as a kill would); resume to finish.
+        out_dir: results folder (created; must not already hold a run).
+        resume_dir: a folder written by an earlier, interrupted (or finished) run with the same
+            configuration: continue it there.
+        checkpoint_every: save the optimizer state every this many steps (0: only at the end).
+        progress: show the progress bar on stderr.
+
+    Returns:
+        dict with best_energy_J, B, C, evaluations, gradient_evaluations, wall_s,
+        feasible_strict, report (the `evaluate --json` fields), references_J, ... (and minima
+        for multistart).
+    """
+    t_start = time.perf_counter()
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {tuple(METHODS)}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+    _check_int("seed", seed, 0, 2**32 - 1)
+    if budget is not None:
+        _check_int("budget (evaluations)", budget, 1)
+    if max_steps is not None:
+        _check_int("max_steps", max_steps, 1)
+    _check_int("checkpoint_every", checkpoint_every, 0)
+    options = dict(options or {})
+    formulation = (
+        Formulation(preset)
+        if penalty_weight_J is None
+        else Formulation(preset, penalty_weight_J=penalty_weight_J)
+    )
+    config = _optimizer_config(method, budget, options)
+    evaluator = evaluator or evaluator_for()
+    identity = _json_normal(
+        {
+            "method": method,
+            "preset": preset,
+            "seed": int(seed),
+            "budget_evaluations": budget,
+            "optimizer_config": dataclasses.asdict(config),
+            "penalty_weight_J": formulation.penalty_weight_J if formulation.penalized else None,
+            "model": evaluator_settings(evaluator),
+        }
+    )
+
+    if resume_dir is not None:
+        resume_dir = os.fspath(resume_dir)
+        if out_dir is not None and os.path.abspath(os.fspath(out_dir)) != os.path.abspath(
+            resume_dir
+        ):
+            raise ValueError(f"--out {out_dir} and --resume {resume_dir} must be the same folder")
+        config_path = os.path.join(resume_dir, "config.json")
+        if not os.path.isfile(config_path):
+            raise ValueError(f"cannot resume: {resume_dir} holds no run (no config.json)")
+        with open(config_path) as fh:
+            stored = json.load(fh)
+        if stored.get("run") != identity:
+            old = stored.get("run", {})
+            diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
+            details = "; ".join(
+                f"{k}: stored {old.get(k)!r}, now {identity.get(k)!r}" for k in diff
+            )
+            raise ValueError(f"cannot resume {resume_dir}: it is a different run ({details})")
+        out_dir = resume_dir
+    elif out_dir is not None:
+        out_dir = os.fspath(out_dir)
+        if os.path.exists(os.path.join(out_dir, "config.json")):
+            raise ValueError(
+                f"{out_dir} already holds a run; continue it with --resume {out_dir} "
+                "or choose another --out folder"
+            )
+        os.makedirs(out_dir, exist_ok=True)
+        stored = {"run": identity, "parts": []}
+
+    problem = _problem(evaluator, formulation)
+    module = METHODS[method]
+    total = _total_steps(method, config)
+    steps = total if max_steps is None else min(total, max_steps)
+    ckpt = None if out_dir is None else os.path.join(out_dir, CHECKPOINT)
+    wall_before = 0.0
+    cap = math.inf if budget is None else budget
+    if ckpt is not None:
+        stored.setdefault("parts", []).append(run_info())
+        _write_json(os.path.join(out_dir, "config.json"), stored)
+        wall_path = os.path.join(ckpt, "wall.json")
+        if os.path.isfile(wall_path):
+            with open(wall_path) as fh:
+                wall_before = float(json.load(fh)["wall_s"])
+        history_path = os.path.join(ckpt, "history.json")  # written by optim.run
+        if resume_dir is not None and os.path.isfile(history_path):
+            with open(history_path) as fh:
+                saved = json.load(fh)
+            if saved["step"] and saved["n_fev"][-1] + saved["n_gev"][-1] >= cap:
+                steps = len(saved["step"])  # the budget ended it: reload, do not step again
+
+    label = f"{method}/{preset}/seed {seed}"
+    bar = ProgressBar(label, total) if progress else None
+
+    def save_progress(history: dict[str, list]) -> None:
+        wall_s = wall_before + time.perf_counter() - t_start
+        _write_json(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
+        _write_history(os.path.join(out_dir, "history.csv"), history)
+
+    def callback(step: int, state: Any, record: dict[str, float]) -> bool:
+        count = record["n_fev"] + record["n_gev"]
+        if bar is not None:
+            bar.update(step, record["best_f"], record["n_fev"], record["wall_s"])
+        if ckpt is not None and checkpoint_every and step % checkpoint_every == 0:
+            with open(os.path.join(ckpt, "history.json")) as fh:  # optim.run just saved it
+                save_progress(json.load(fh))
+        return count >= cap
+
+    if progress:
+        sys.stderr.write(f"{label}: compiling and evaluating the start points...\n")
+        sys.stderr.flush()
+    key = jax.random.PRNGKey(seed)
+    out = base.run(
+        module,
+        key,
+        problem,
+        config,
+        max_steps=steps,
+        callback=callback,
+        checkpoint_dir=ckpt,
+        checkpoint_every=checkpoint_every,
+    )
+    if bar is not None:
+        bar.close()
+    result = out.result
+    n_eval = result.n_fev + result.n_gev
+    history = {k: np.asarray(v).tolist() for k, v in out.history.items()}
+    stop = "budget" if out.stop == "callback" or n_eval >= cap else out.stop
+    complete = stop in ("optimizer", "budget") or len(history["step"]) >= total
+
+    # The report: an independent host-side evaluation of the best point and the references.
+    x = np.asarray(result.x, np.float64)
+    B, C = x[:7], x[7:]
+    refs = [params.COEFFICIENT_SETS[name] for name in REFERENCE_SETS]
+    minima = list(getattr(result, "minima", ()))
+    rows_B = np.array([B] + [r[0] for r in refs] + [m.x[:7] for m in minima])
+    rows_C = np.array([C] + [r[1] for r in refs] + [m.x[7:] for m in minima])
+    reports = _evaluate_padded(evaluator, rows_B, rows_C)
+    record = evaluate_record(evaluator, B, C, report=type(reports)(*(f[0] for f in reports)))
+    references = {name: float(reports.energy_J[1 + i]) for i, name in enumerate(REFERENCE_SETS)}
+    energy = record["energy_J"]
+    wall_s = wall_before + time.perf_counter() - t_start
+    best = {
+        "method": method,
+        "preset": preset,
+        "seed": int(seed),
+        "budget_evaluations": budget,
+        "best_energy_J": energy,
+        "objective_J": float(result.fun),
+        "B": B.tolist(),
+        "C": C.tolist(),
+        "feasible_strict": _feasible(record),
+        "evaluations": result.n_fev,
+        "gradient_evaluations": result.n_gev,
+        "steps": len(history["step"]),
+        "total_steps": total,
+        "iterations": result.n_steps,
+        "stop": stop,
+        "reason": result.reason,
+        "complete": bool(complete),
+        "wall_s": wall_s,
+        "references_J": references,
+        "saving_vs_nominal_percent": 100.0 * (1.0 - energy / references["nominal"]),
+        "beats": {name: bool(energy < e) for name, e in references.items()},
+        "report": record,
+        "out_dir": out_dir,
+    }
+    if method == "multistart":
+        best["lane_stops"] = dict(collections.Counter(result.lane_reason))
+        best["minima"] = [
+            {
+                "B": m.x[:7].tolist(),
+                "C": m.x[7:].tolist(),
+                "objective_J": m.fun,
+                "energy_J": float(reports.energy_J[1 + len(refs) + i]),
+                "feasible_strict": bool(
+                    reports.torque_limit_ok[1 + len(refs) + i]
+                    & reports.velocity_limit_ok[1 + len(refs) + i]
+                    & reports.arrival_ok[1 + len(refs) + i]
+                ),
+                "lanes": list(m.lanes),
+                "converged": m.converged,
+            }
+            for i, m in enumerate(minima)
+        ]
+    if out_dir is not None:
+        _write_history(os.path.join(out_dir, "history.csv"), history)
+        _write_json(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
+        _write_json(os.path.join(out_dir, "best.json"), best)
+        if method == "multistart":
+            _write_json(os.path.join(out_dir, "minima.json"), best["minima"])
+    return best
+
+
+# ---- command line --------------------------------------------------------------------------
+
+
+def _option(text: str) -> tuple[str, Any]:
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value
+    return name.strip(), parsed
+
+
+def add_parser(subparsers: Any, common: Any) -> argparse.ArgumentParser:
+    """Register `baxter-jax optimize`."""
+    from .cli import _model_options
+
+    parser = subparsers.add_parser(
+        "optimize",
+        help="minimize the energy with ga, cmaes or multistart (results folder, resumable)",
+        description="Minimize the energy over (B, C) with one method and one preset. "
+        "Progress goes to stderr; --json prints one JSON object on stdout.",
+    )
+    common(parser)
+    _model_options(parser)
+    parser.add_argument(
+        "--method", choices=tuple(METHODS), help="the optimizer (required unless --resume)"
+    )
+    parser.add_argument(
+        "--preset", choices=PRESETS, help="the formulation (default paper, or the resumed run's)"
+    )
+    parser.add_argument("--seed", type=int, help="PRNG seed (default 0, or the resumed run's)")
+    parser.add_argument(
+        "--budget",
+        type=int,
+        metavar="EVALS",
+        help="cap on energy evaluations (a gradient counts as one); GA and CMA-ES also get "
+        "as many generations as fit. Default: the method's own budget (GA: the study's "
+        "200 x 140 generations)",
+    )
+    parser.add_argument(
+        "--option",
+        type=_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a field of the method's Config (repeatable), e.g. population_size=40",
+    )
+    parser.add_argument(
+        "--penalty-weight",
+        type=float,
+        metavar="J",
+        help="strict preset: penalty weight in J per unit of normalized violation (default 100)",
+    )
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        metavar="K",
+        help="stop after K steps in total (generations; multistart: blocks of iterations) "
+        "without changing the run; finish it later with --resume",
+    )
+    parser.add_argument("--checkpoint-every", type=int, default=10, metavar="K")
+    parser.add_argument("--out", metavar="DIR", help="results folder (new)")
+    parser.add_argument("--resume", metavar="DIR", help="continue the run stored in DIR")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    return parser
+
+
+def _resumed_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """Fill the options left at their defaults from the resumed run's config.json."""
+    from .cli import _model_options
+
+    model_parser = argparse.ArgumentParser()
+    _model_options(model_parser)
+    defaults = vars(model_parser.parse_args([]))
+    path = os.path.join(args.resume, "config.json")
+    if not os.path.isfile(path):
+        raise ValueError(f"cannot resume: {args.resume} holds no run (no config.json)")
+    with open(path) as fh:
+        stored = json.load(fh).get("run", {})
+    model = stored.get("model", {})
+    if model.get("dtype") == "float64" and not args.x64:
+        raise ValueError(f"the run in {args.resume} is float64: resume it with --x64")
+    for name, key in (
+        ("backend", "backend"),
+        ("tf", "t_final_s"),
+        ("samples", "n_samples"),
+        ("energy_measure", "energy_measure"),
+    ):
+        if getattr(args, name) == defaults[name] and key in model:
+            setattr(args, name, model[key])
+    if not args.no_spring and args.spring_stiffness is None and "spring_stiffness_N_m" in model:
+        args.spring_stiffness = model["spring_stiffness_N_m"]
+    for name in ("method", "preset", "seed"):
+        if getattr(args, name) is None:
+            setattr(args, name, stored.get(name))
+    if args.budget is None:
+        args.budget = stored.get("budget_evaluations")
+    if args.penalty_weight is None:
+        args.penalty_weight = stored.get("penalty_weight_J")
+    if not args.option and stored.get("method") == args.method:
+        # the stored effective config reproduces itself (budget-derived fields included)
+        args.option = list(stored.get("optimizer_config", {}).items())
+    return stored
+
+
+def run(args: argparse.Namespace) -> int:
+    """`baxter-jax optimize`: run, write the folder, print a summary or one JSON object."""
+    from .cli import _arm
+
+    if args.resume is not None:
+        _resumed_settings(args)
+    if args.method is None:
+        raise ValueError("--method is required (ga, cmaes or multistart) unless --resume DIR")
+    method = args.method
+    preset = "paper" if args.preset is None else args.preset
+    seed = 0 if args.seed is None else args.seed
+    arm = _arm(args)
+    evaluator = evaluator_for(
+        backend=args.backend,
+        dtype="float64" if args.x64 else "float32",
+        t_final_s=args.tf,
+        n_samples=args.samples,
+        spring_stiffness=arm.spring_stiffness,
+        energy_measure=args.energy_measure,
+    )
+    best = optimize(
+        method,
+        preset,
+        seed,
+        args.budget,
+        options=dict(args.option),
+        evaluator=evaluator,
+        penalty_weight_J=args.penalty_weight,
+        max_steps=args.max_steps,
+        out_dir=args.out,
+        resume_dir=args.resume,
+        checkpoint_every=args.checkpoint_every,
+        progress=not args.no_progress,
+    )
+    if args.json:
+        print(json.dumps({**best, **run_info()}))
+        return 0
+    refs = best["references_J"]
+    print(
+        f"{method} on preset '{preset}', seed {seed}: best energy {best['best_energy_J']:.6f} J "
+        f"({best['saving_vs_nominal_percent']:.3f} % below nominal {refs['nominal']:.6f} J)"
+    )
+    print(
+        f"Table 5 in this model: paper-ga {refs['paper-ga']:.6f} J, paper-gs "
+        f"{refs['paper-gs']:.6f} J; beats them: {best['beats']['paper-ga']}, "
+        f"{best['beats']['paper-gs']}"
+    )
+    print("B = " + ", ".join(f"{b:.6g}" for b in best["B"]))
+    print("C = " + ", ".join(f"{c:.6g}" for c in best["C"]))
+    print(
+        f"feasible under strict: {best['feasible_strict']}; evaluations {best['evaluations']} "
+        f"(+{best['gradient_evaluations']} gradients), {best['steps']}/{best['total_steps']} "
+        f"steps, stop: {best['stop']} ({best['reason']}), {best['wall_s']:.1f} s"
+    )
+    if method == "multistart":
+        print(f"distinct local minima: {len(best['minima'])}")
+    if best["out_dir"]:
+        print(f"results in {best['out_dir']}")
+    return 0

@@ -1,0 +1,214 @@
+"""The energy problem: 14 variables x = (B_1..7, C_1..7), a preset's box, and its penalties.
+
+A formulation preset is a config (`Formulation`), not a code path:
+
+- ``paper``: the study's box of Eqs. 11-15 only (SPEC §4);
+- ``paper-t5``: the rounded box B in [0.009, 0.025], C in [2.4, 4.1] that Table 5 suggests;
+- ``strict``: the box of Eqs. 11-15 plus exact penalties for (a) torque saturation, (b) velocity
+  limits and (c) arrival within 0.5 deg at t_f (SPEC §4).
+
+Strict penalties act on normalized violations, each zero exactly when its constraint holds:
+``v_torque = sum_i max(0, max_t |tau_i| / tau_max_i - 1)``, ``v_velocity`` likewise with the
+velocity limits, ``v_arrival = sum_i max(0, arrival_error_i / 0.5 deg - 1)``; the objective is
+``E + w * sum_k (v_k + v_k**2)`` with ``w = penalty_weight_J`` (default 100 J). The linear part
+makes the penalty exact: where ``w`` exceeds the constraints' Lagrange multipliers (the energy
+saved per unit of normalized violation, well under 1 J near the box corner that ends short, so
+100 J leaves a wide margin) the penalized minimum is the constrained one, i.e. feasible; the
+quadratic part makes large violations steep. The objective is then the plain energy on feasible
+points, so `fun` values are joules wherever the best point lies.
+
+The optimizers scale the variables as B * 1e4 and C * 1e2 (the study's Eqs. 17-18).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from . import params
+from .energy import EnergyReport, Evaluator, cpu_compiler_options
+from .optim import BoxProblem
+
+__all__ = [
+    "PRESETS",
+    "Formulation",
+    "constraint_violations",
+    "join",
+    "make_problem",
+    "objective",
+    "penalty",
+    "split",
+]
+
+PRESETS = ("paper", "paper-t5", "strict")
+PENALTY_WEIGHT_J = 100.0
+VARIABLE_NAMES = tuple(f"B_{j}" for j in params.JOINT_NAMES) + tuple(
+    f"C_{j}" for j in params.JOINT_NAMES
+)
+SCALE = np.array([params.B_SCALE] * params.N_JOINTS + [params.C_SCALE] * params.N_JOINTS)
+
+
+@dataclasses.dataclass(frozen=True)
+class Formulation:
+    """A formulation preset: its box and whether (and how hard) the strict constraints penalize.
+
+    Attributes:
+        preset: 'paper', 'paper-t5' or 'strict'.
+        penalty_weight_J: w of the strict penalty ``w * sum_k (v_k + v_k**2)`` (J per unit of
+            normalized violation); unused by the box-only presets.
+    """
+
+    preset: str = "paper"
+    penalty_weight_J: float = PENALTY_WEIGHT_J
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; expected one of {PRESETS}")
+        w = self.penalty_weight_J
+        if (
+            isinstance(w, bool)
+            or not isinstance(w, (int, float))
+            or not (math.isfinite(w) and w > 0)
+        ):
+            raise ValueError(f"penalty_weight_J must be a positive finite number of J, got {w!r}")
+
+    @property
+    def penalized(self) -> bool:
+        """Whether the torque, velocity and arrival constraints enter the objective."""
+        return self.preset == "strict"
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds (14,) of x = (B, C) in original units."""
+        b_lo, b_hi, c_lo, c_hi = params.box_bounds(self.preset)
+        return np.concatenate([b_lo, c_lo]), np.concatenate([b_hi, c_hi])
+
+
+def split(x: Array) -> tuple[Array, Array]:
+    """x (..., 14) -> B (..., 7), C (..., 7)."""
+    return x[..., : params.N_JOINTS], x[..., params.N_JOINTS :]
+
+
+def join(B: Array, C: Array) -> Array:
+    """B (..., 7), C (..., 7) -> x (..., 14)."""
+    return jnp.concatenate([jnp.asarray(B), jnp.asarray(C)], axis=-1)
+
+
+def constraint_violations(report: EnergyReport) -> dict[str, Array]:
+    """Normalized violations (...,) of the strict constraints, each >= 0 and 0 iff satisfied."""
+    dt = report.energy_J.dtype
+
+    def excess(peak: Array, limit: tuple[float, ...]) -> Array:
+        return jnp.sum(jnp.maximum(peak / jnp.asarray(limit, dt) - 1.0, 0.0), axis=-1)
+
+    return {
+        "torque": excess(report.peak_abs_torque_Nm, params.TORQUE_LIMIT_NM),
+        "velocity": excess(report.peak_abs_velocity_rad_s, params.VELOCITY_LIMIT_RAD_S),
+        "arrival": excess(
+            report.arrival_error_deg, (params.ARRIVAL_TOLERANCE_DEG,) * params.N_JOINTS
+        ),
+    }
+
+
+def penalty(report: EnergyReport, weight_J: float = PENALTY_WEIGHT_J) -> Array:
+    """Strict penalty ``w * sum_k (v_k + v_k**2)`` in J, (...); 0 on feasible points."""
+    return weight_J * sum(v + v * v for v in constraint_violations(report).values())
+
+
+def objective(evaluator: Evaluator, formulation: Formulation, x: Array) -> Array:
+    """Objective (J) at points x (..., 14): the energy, plus the penalty under 'strict' (pure)."""
+    report = evaluator.report(*split(x))
+    if formulation.penalized:
+        return report.energy_J + penalty(report, formulation.penalty_weight_J)
+    return report.energy_J
+
+
+def _chunked(fn: Callable[[Array], tuple[Array, ...]], x: Array, size: int) -> tuple[Array, ...]:
+    """fn over the rows of x (n, d) as ``lax.map`` over chunks of ``size`` rows (memory bounded).
+
+    The last chunk is padded by repeating the last row (finite values, discarded afterwards), so
+    a single compiled chunk body serves every batch size.
+    """
+    n = x.shape[0]
+    size = max(1, min(size, n))
+    n_chunks = -(-n // size)
+    pad = n_chunks * size - n
+    if pad:
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+    if n_chunks == 1:
+        out = fn(x)
+    else:
+        out = jax.lax.map(fn, x.reshape(n_chunks, size, x.shape[1]))
+        out = tuple(a.reshape((n_chunks * size,) + a.shape[2:]) for a in out)
+    return tuple(a[:n] for a in out)
+
+
+def make_problem(
+    preset: str | Formulation = "paper",
+    evaluator: Evaluator | None = None,
+    *,
+    penalty_weight_J: float = PENALTY_WEIGHT_J,
+    chunk_size: int | None = None,
+    grad_chunk_size: int | None = None,
+) -> BoxProblem:
+    """The energy problem of a preset as a batched :class:`~baxter_jax.optim.BoxProblem`.
+
+    Variables x = (B_1..7, C_1..7) (14,), scale (1e4 x 7, 1e2 x 7), box of the preset.
+    ``fun`` (n, 14) -> (n,) objective in J and ``value_and_grad`` (n, 14) -> ((n,), (n, 14))
+    (exact gradient in original variables, reverse mode or the evaluator's ``grad_mode``) are
+    jit-traceable; each runs as
+    ``lax.map`` over chunks of ``vmap`` (chunk sizes default to the evaluator's ``chunk_size``
+    and ``grad_chunk_size``), each chunk's gradient complete inside the map body, so memory is
+    bounded at any batch size. Jitted optimizer steps use the backend's ``cpu_compiler_options``.
+
+    Args:
+        preset: 'paper', 'paper-t5', 'strict', or a :class:`Formulation`.
+        evaluator: the model, task and numerics; default ``Evaluator()``.
+        penalty_weight_J: strict penalty weight (ignored when ``preset`` is a Formulation).
+        chunk_size, grad_chunk_size: candidates per chunk of ``fun`` / ``value_and_grad``.
+    """
+    formulation = (
+        preset
+        if isinstance(preset, Formulation)
+        else Formulation(preset, penalty_weight_J=penalty_weight_J)
+    )
+    evaluator = evaluator or Evaluator()
+    for name, value in (("chunk_size", chunk_size), ("grad_chunk_size", grad_chunk_size)):
+        if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    size = int(chunk_size or evaluator.chunk_size)
+    grad_size = int(grad_chunk_size or evaluator.grad_chunk_size)
+
+    def single(x: Array) -> Array:
+        return objective(evaluator, formulation, x)
+
+    def fun(x: Array) -> Array:
+        return _chunked(lambda xs: (jax.vmap(single)(xs),), x, size)[0]
+
+    if evaluator.grad_mode == "forward":  # jacfwd over the 14 variables: no stored residuals
+
+        def single_value_and_grad(x: Array) -> tuple[Array, Array]:
+            grad, value = jax.jacfwd(lambda y: (single(y),) * 2, has_aux=True)(x)
+            return value, grad
+
+    else:
+        single_value_and_grad = jax.value_and_grad(single)
+
+    def value_and_grad(x: Array) -> tuple[Array, Array]:
+        return _chunked(jax.vmap(single_value_and_grad), x, grad_size)
+
+    lower, upper = formulation.bounds()
+    return BoxProblem(
+        lower,
+        upper,
+        fun,
+        value_and_grad=value_and_grad,
+        scale=SCALE,
+        names=VARIABLE_NAMES,
+        compiler_options=cpu_compiler_options(evaluator.backend),
+    )
