@@ -7,6 +7,7 @@ Public API (everything else may change without notice):
     torque_fn, dh_frames                 inverse dynamics backends (dynamics.py)
     mjcf_xml, mj_model, ASSET_PATH       the MJCF model (model.py)
     calibrate_spring_stiffness           the spring calibration (calibrate.py)
+    make_problem, Formulation, optimize  the optimization problem and its runner (problem.py, optimize.py)
     validate_coefficients, bounds_violations, cpu_compiler_options
 """
 
@@ -21,7 +22,9 @@ from .energy import (
     validate_coefficients,
 )
 from .model import ASSET_PATH, mj_model, mjcf_xml
+from .optimize import optimize
 from .params import COEFFICIENT_SETS, JOINT_NAMES, ArmParams, box_bounds
+from .problem import Formulation, make_problem
 from .trajectory import arrival_error_deg, joint_states
 
 __all__ = [
@@ -31,6 +34,7 @@ __all__ = [
     "ArmParams",
     "EnergyReport",
     "Evaluator",
+    "Formulation",
     "Task",
     "arrival_error_deg",
     "bounds_violations",
@@ -39,8 +43,10 @@ __all__ = [
     "cpu_compiler_options",
     "dh_frames",
     "joint_states",
+    "make_problem",
     "mj_model",
     "mjcf_xml",
+    "optimize",
     "torque_fn",
     "validate_coefficients",
 ]

@@ -1,0 +1,72 @@
+"""Throughput vs batch size of the records in benchmarks/results/ (PNG).
+
+python benchmarks/plot.py [results-dir] [--out benchmarks/throughput.png]
+"""
+
+import argparse
+import json
+import pathlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+
+def main() -> None:
+    here = pathlib.Path(__file__).parent
+    parser = argparse.ArgumentParser()
+    parser.add_argument("folder", nargs="?", default=here / "results")
+    parser.add_argument("--out", default=here / "throughput.png")
+    args = parser.parse_args()
+    series: dict[tuple, list[tuple[int, float]]] = {}
+    baselines: dict[str, float] = {}
+    for path in sorted(pathlib.Path(args.folder).glob("throughput-*.json")):
+        record = json.loads(path.read_text())
+        device = record["device"]["device_kind"]
+        for row in record["rows"]:
+            if row["backend"] == "c-mujoco-loop":
+                baselines[device] = max(baselines.get(device, 0.0), row["trajectories_per_s"])
+                continue
+            kind = row.get("kind", "energy") + (
+                f" {row['grad_mode']}" if row.get("grad_mode") else ""
+            )
+            key = (device, row["backend"], kind, row["dtype"])
+            series.setdefault(key, []).append((row["batch"], row["trajectories_per_s"]))
+    fig, ax = plt.subplots(figsize=(9, 6))
+    for (device, backend, kind, dtype), points in sorted(series.items()):
+        best: dict[int, float] = {}
+        for batch, rate in points:  # best over chunk sizes and repeated records
+            best[batch] = max(best.get(batch, 0.0), rate)
+        xs = sorted(best)
+        style = "-" if kind == "energy" else "--"
+        ax.plot(
+            xs,
+            [best[x] for x in xs],
+            style,
+            marker="o",
+            label=f"{backend} {kind} {dtype} ({device})",
+        )
+    for i, (device, rate) in enumerate(sorted(baselines.items())):
+        ax.axhline(rate, color="gray", linestyle=":", linewidth=1)
+        ax.text(
+            1,
+            rate * (1.1 if i % 2 else 0.7),
+            f"C MuJoCo mj_inverse loop, one core ({device})",
+            fontsize=7,
+            color="gray",
+        )
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("candidates per call")
+    ax.set_ylabel("trajectories / s (1201 samples each)")
+    ax.set_title("Batched energy evaluation throughput")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=120)
+    print(args.out)
+
+
+if __name__ == "__main__":
+    main()
