@@ -301,6 +301,13 @@ def reflect_into_box(z: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Ar
     return jnp.clip(lower + t, lower, upper)
 
 
+def finite_mean(values: jax.Array) -> jax.Array:
+    """Mean of the finite entries (inf if there is none): the ``mean_f`` history field."""
+    finite = jnp.isfinite(values)
+    mean = jnp.sum(jnp.where(finite, values, 0.0)) / jnp.maximum(jnp.sum(finite), 1)
+    return jnp.where(jnp.any(finite), mean, jnp.inf)
+
+
 def nan_to_inf(f: jax.Array) -> jax.Array:
     """Replace NaN by +inf so that a NaN can never be the minimum."""
     return jnp.where(jnp.isnan(f), jnp.inf, f)

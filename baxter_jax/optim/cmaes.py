@@ -44,6 +44,7 @@ from .base import (
     Result,
     as_raw_key,
     check_range,
+    finite_mean,
     from_dict,
     problem_jit,
     pytree_dataclass,
@@ -359,11 +360,9 @@ def step(state: State, problem: BoxProblem, config: Config | None = None) -> Sta
 @jax.jit
 def metrics(state: State) -> dict[str, jax.Array]:
     """History fields: best_f, mean_f (mean of the last generation's finite values), n_fev, ..."""
-    finite = jnp.isfinite(state.values)
-    mean = jnp.sum(jnp.where(finite, state.values, 0.0)) / jnp.maximum(jnp.sum(finite), 1)
     return {
         "best_f": state.best_f,
-        "mean_f": jnp.where(jnp.any(finite), mean, jnp.inf),
+        "mean_f": finite_mean(state.values),
         "n_fev": state.n_fev,
         "n_gev": jnp.int32(0),
         "stopped": state.stop_code != RUNNING,

@@ -53,6 +53,7 @@ from .base import (
     check_choice,
     check_range,
     evaluate_scaled,
+    finite_mean,
     from_dict,
     problem_jit,
     pytree_dataclass,
@@ -362,11 +363,9 @@ def step(state: State, problem: BoxProblem, config: Config | None = None) -> Sta
 @jax.jit
 def metrics(state: State) -> dict[str, jax.Array]:
     """History fields: best_f, mean_f (mean of the finite fitness values), n_fev, n_gev, stopped."""
-    finite = jnp.isfinite(state.fitness)
-    mean = jnp.sum(jnp.where(finite, state.fitness, 0.0)) / jnp.maximum(jnp.sum(finite), 1)
     return {
         "best_f": state.best_f,
-        "mean_f": jnp.where(jnp.any(finite), mean, jnp.inf),
+        "mean_f": finite_mean(state.fitness),
         "n_fev": state.n_fev,
         "n_gev": jnp.int32(0),
         "stopped": state.stop_code != RUNNING,

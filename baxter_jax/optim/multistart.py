@@ -56,6 +56,7 @@ from .base import (
     check_choice,
     check_range,
     evaluate_scaled,
+    finite_mean,
     from_dict,
     problem_jit,
     pytree_dataclass,
@@ -502,11 +503,9 @@ def step(state: State, problem: BoxProblem, config: Config | None = None) -> Sta
 @jax.jit
 def metrics(state: State) -> dict[str, jax.Array]:
     """History fields: best_f and mean_f over lanes, n_fev, n_gev, stopped."""
-    finite = jnp.isfinite(state.f)
-    mean = jnp.sum(jnp.where(finite, state.f, 0.0)) / jnp.maximum(jnp.sum(finite), 1)
     return {
         "best_f": jnp.min(state.f),
-        "mean_f": jnp.where(jnp.any(finite), mean, jnp.inf),
+        "mean_f": finite_mean(state.f),
         "n_fev": state.n_fev_trial + jnp.sum(state.lane_fev),
         "n_gev": jnp.sum(state.lane_gev),
         "stopped": state.stop_code != 0,
