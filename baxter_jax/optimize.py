@@ -46,7 +46,7 @@ import os
 import sys
 import time
 import warnings
-from typing import IO, Any
+from typing import Any
 
 import jax
 import numpy as np
@@ -56,11 +56,11 @@ from .energy import Evaluator, Task, bounds_violations
 from .info import run_info
 from .optim import base, cmaes, ga, multistart
 from .problem import PRESETS, VARIABLE_NAMES, Formulation, make_problem
+from .progress import ProgressBar
 
 __all__ = [
     "DEFAULT_OPTIONS",
     "METHODS",
-    "ProgressBar",
     "add_parser",
     "evaluate_record",
     "evaluator_for",
@@ -197,58 +197,6 @@ def evaluate_record(
 
 def _feasible(record: dict[str, Any]) -> bool:
     return record["torque_limit_ok"] and record["velocity_limit_ok"] and record["arrival_ok"]
-
-
-class ProgressBar:
-    """A dependency-free progress line on stderr: step, bar, best value, evaluations, time.
-
-    On a terminal the line is redrawn in place; otherwise a line is written at most every
-    ``interval_s`` seconds (and for the last step).
-    """
-
-    def __init__(
-        self,
-        label: str,
-        total: int,
-        stream: IO[str] | None = None,
-        width: int = 20,
-        interval_s: float = 10.0,
-    ) -> None:
-        self.label, self.total, self.width = label, max(int(total), 1), width
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.interval_s = interval_s
-        self._last = -math.inf
-        self._pending: str | None = None
-
-    def update(self, step: int, best: float, evaluations: int, wall_s: float) -> None:
-        """Show the state after ``step`` of ``total`` steps."""
-        self._pending = self._line(step, best, evaluations, wall_s)
-        now = time.perf_counter()
-        if self.tty or step >= self.total or now - self._last >= self.interval_s:
-            self._last = now
-            self._write()
-
-    def close(self) -> None:
-        """Show the last state if it was held back, and end the line."""
-        if self._pending is not None:
-            self._write()
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
-
-    def _line(self, step: int, best: float, evaluations: int, wall_s: float) -> str:
-        filled = min(self.width, round(self.width * step / self.total))
-        bar = "#" * filled + "-" * (self.width - filled)
-        return (
-            f"{self.label} {step}/{self.total} [{bar}] best {best:.6f} J  "
-            f"evals {evaluations}  {wall_s:.1f} s"
-        )
-
-    def _write(self) -> None:
-        self.stream.write(("\r" + self._pending) if self.tty else self._pending + "\n")
-        self.stream.flush()
-        self._pending = None
 
 
 def _json_normal(obj: Any) -> Any:
@@ -454,7 +402,7 @@ def optimize(
     def callback(step: int, state: Any, record: dict[str, float]) -> bool:
         count = record["n_fev"] + record["n_gev"]
         if bar is not None:
-            bar.update(step, record["best_f"], record["n_fev"], record["wall_s"])
+            bar.update(step, f"best {record['best_f']:.6f} J  evals {record['n_fev']}")
         if ckpt is not None and checkpoint_every and step % checkpoint_every == 0:
             with open(os.path.join(ckpt, "history.json")) as fh:  # optim.run just saved it
                 save_progress(json.load(fh))

@@ -23,18 +23,18 @@ import csv
 import dataclasses
 import json
 import math
-import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from scipy.stats import norm
 
 from . import params
 from .dynamics import BACKENDS
+from .progress import ProgressBar
 from .sensitivity import (
     GradientResult,
     SobolResult,
@@ -86,66 +86,6 @@ def _check_choice(value: str, choices: Sequence[str], what: str) -> str:
     return value
 
 
-class ProgressBar:
-    """A dependency-free progress bar on a stream (stderr by default): chunks done / total, ETA.
-
-    On a terminal it redraws one line in place; elsewhere (a log file, a pipe) it writes a line at
-    the first chunk, at every further 10 % and at the end. The ETA leaves out the first chunk,
-    which carries the compilation.
-    """
-
-    def __init__(self, total: int, label: str, *, stream: IO[str] | None = None) -> None:
-        self.total = max(int(total), 1)
-        self.label = label
-        self.stream = stream if stream is not None else sys.stderr
-        self.done = 0
-        self._start = time.perf_counter()
-        self._first_done_at: float | None = None
-        self._last_decile = -1
-        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
-
-    def update(self, n: int = 1) -> None:
-        """Mark n more chunks done and redraw."""
-        self.done = min(self.done + n, self.total)
-        now = time.perf_counter()
-        if self._first_done_at is None:
-            self._first_done_at = now
-        decile = (10 * self.done) // self.total
-        if self._tty:
-            self.stream.write("\r" + self._line(now))
-            if self.done == self.total:
-                self.stream.write("\n")
-        elif self.done == 1 or decile > self._last_decile or self.done == self.total:
-            self.stream.write(self._line(now) + "\n")
-        self._last_decile = decile
-        self.stream.flush()
-
-    def _line(self, now: float) -> str:
-        width = 24
-        filled = (width * self.done) // self.total
-        bar = "#" * filled + "-" * (width - filled)
-        elapsed = now - self._start
-        after_first = self.done - 1
-        if self.done == self.total:
-            eta = "done"
-        elif after_first > 0 and self._first_done_at is not None:
-            per_chunk = (now - self._first_done_at) / after_first
-            eta = f"ETA {_seconds(per_chunk * (self.total - self.done))}"
-        else:
-            eta = "ETA --"
-        return (
-            f"{self.label} [{bar}] {self.done}/{self.total} chunks, "
-            f"{_seconds(elapsed)} elapsed, {eta}"
-        )
-
-
-def _seconds(s: float) -> str:
-    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
-
-
-# ---- energy: gradient-based sensitivity ------------------------------------------------------
-
-
 def energy_gradient_sensitivity(
     preset: str,
     n: int,
@@ -176,7 +116,7 @@ def energy_gradient_sensitivity(
     n = check_n(n, "n (number of sample points)")
     ev = evaluator if evaluator is not None else _default_evaluator()
     chunk = int(ev.grad_chunk_size)
-    bar = ProgressBar(-(-n // min(chunk, n)), "dE/dx") if progress else None
+    bar = ProgressBar("dE/dx", -(-n // min(chunk, n)), unit=" chunks") if progress else None
     j = params.N_JOINTS
 
     def value_and_grad(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -349,7 +289,7 @@ def energy_sobol(
     ev = evaluator if evaluator is not None else _default_evaluator()
     points = design.points()
     n_chunks = -(-points.shape[0] // min(int(ev.chunk_size), points.shape[0]))
-    bar = ProgressBar(n_chunks, "E(x)") if progress else None
+    bar = ProgressBar("E(x)", n_chunks, unit=" chunks") if progress else None
     reports = _evaluate_reports(ev, points, bar)
     f_a, f_b, f_ab = design.split(reports["energy_J"])
     base = sobol_analyze(

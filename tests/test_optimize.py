@@ -19,7 +19,8 @@ import pytest
 
 from baxter_jax import cli, params
 from baxter_jax.dynamics import BACKENDS
-from baxter_jax.optimize import ProgressBar, evaluator_for, optimize
+from baxter_jax.optimize import evaluator_for, optimize
+from baxter_jax.progress import ProgressBar
 
 FAST = "rnea" if "rnea" in BACKENDS else "mjx"
 SAMPLES = 121
@@ -273,7 +274,7 @@ def test_progress_bar_lines():
     stream = io.StringIO()
     bar = ProgressBar("ga/paper/seed 0", 4, stream=stream, width=4, interval_s=0.0)
     for step in range(1, 5):
-        bar.update(step, 30.0 - step, 10 * step, 0.5 * step)
+        bar.update(step, f"best {30.0 - step:.6f} J  evals {10 * step}")
     bar.close()
     lines = stream.getvalue().splitlines()
     assert len(lines) == 4 and lines[-1].startswith("ga/paper/seed 0 4/4 [####] best 26.000000 J")
@@ -281,7 +282,7 @@ def test_progress_bar_lines():
     held = io.StringIO()  # not a terminal: at most one line per interval, the last one on close
     bar = ProgressBar("cmaes", 10, stream=held, interval_s=1e9)
     for step in range(1, 4):
-        bar.update(step, 1.0 / step, step, 0.0)
+        bar.update(step, f"best {1.0 / step:.6f} J  evals {step}")
     bar.close()
     lines = held.getvalue().splitlines()
     assert (

@@ -254,7 +254,7 @@ def test_study_claims_are_computed():
 
 def test_progress_bar_counts_chunks_and_eta():
     stream = io.StringIO()
-    bar = ProgressBar(3, "E(x)", stream=stream)
+    bar = ProgressBar("E(x)", 3, unit=" chunks", stream=stream)
     for _ in range(3):
         bar.update()
     text = stream.getvalue()
