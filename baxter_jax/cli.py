@@ -37,24 +37,26 @@ def _seven_floats(text: str) -> tuple[float, ...]:
     return values
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return value
+def _float_above(minimum: float, *, inclusive: bool):
+    """argparse type: a finite number > minimum (>= with inclusive)."""
+    relation = ">=" if inclusive else ">"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (math.isfinite(value) and (value >= minimum if inclusive else value > minimum)):
+            raise argparse.ArgumentTypeError(
+                f"expected a finite number {relation} {minimum:g}, got {text!r}"
+            )
+        return value
+
+    return parse
 
 
-def _nonnegative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return value
+_positive_float = _float_above(0.0, inclusive=False)
+_nonnegative_float = _float_above(0.0, inclusive=True)
 
 
 def _int_at_least(minimum: int):
@@ -249,14 +251,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "arrival_ok": bool(r.arrival_ok),
         "within_paper_bounds": not violations,
         "bounds_violations": violations,
-        "settings": {
-            "backend": ev.backend,
-            "dtype": ev.dtype,
-            "t_final_s": ev.task.t_final_s,
-            "n_samples": ev.task.n_samples,
-            "spring_stiffness_N_m": ev.arm.spring_stiffness,
-            "energy_measure": ev.energy_measure,
-        },
+        "settings": ev.settings(),
         **run_info(),
     }
     if args.json:

@@ -177,6 +177,17 @@ class Evaluator:
             f"n_samples={self.task.n_samples}, spring_stiffness={self.arm.spring_stiffness} N/m)"
         )
 
+    def settings(self) -> dict[str, object]:
+        """The settings that determine the numbers (recorded next to every result)."""
+        return {
+            "backend": self.backend,
+            "dtype": self.dtype,
+            "t_final_s": self.task.t_final_s,
+            "n_samples": self.task.n_samples,
+            "spring_stiffness_N_m": self.arm.spring_stiffness,
+            "energy_measure": self.energy_measure,
+        }
+
     # ---- pure JAX functions ------------------------------------------------------------------
 
     def _cast(self, B: Array, C: Array) -> tuple[Array, Array]:

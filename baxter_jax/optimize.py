@@ -146,14 +146,7 @@ def _problem(evaluator: Evaluator, formulation: Formulation) -> base.BoxProblem:
 
 def evaluator_settings(evaluator: Evaluator) -> dict[str, Any]:
     """The settings of an evaluator that determine its numbers (the `evaluate --json` settings)."""
-    return {
-        "backend": evaluator.backend,
-        "dtype": evaluator.dtype,
-        "t_final_s": evaluator.task.t_final_s,
-        "n_samples": evaluator.task.n_samples,
-        "spring_stiffness_N_m": evaluator.arm.spring_stiffness,
-        "energy_measure": evaluator.energy_measure,
-    }
+    return evaluator.settings()
 
 
 def _evaluate_padded(evaluator: Evaluator, B: np.ndarray, C: np.ndarray):

@@ -461,14 +461,7 @@ def build_record(args: argparse.Namespace, result, evaluator, wall_s: float) -> 
         rec["preset"] = args.preset
         rec["joints"] = list(params.JOINT_NAMES)
         rec["claims"] = {k: study_claims(names, v, cis[k]) for k, v in measures.items()}
-        rec["evaluator"] = {
-            "backend": evaluator.backend,
-            "dtype": evaluator.dtype,
-            "t_final_s": evaluator.task.t_final_s,
-            "n_samples": evaluator.task.n_samples,
-            "spring_stiffness_N_m": evaluator.arm.spring_stiffness,
-            "energy_measure": evaluator.energy_measure,
-        }
+        rec["evaluator"] = evaluator.settings()
     rec["wall_s"] = wall_s
     rec["evaluations_per_s"] = rec["n_evaluations"] / wall_s if wall_s > 0 else None
     return rec

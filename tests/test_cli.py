@@ -59,7 +59,7 @@ def test_evaluate_table_with_explicit_coefficients_out_of_bounds():
         (("evaluate", "--B", "nan,1,1,1,1,1,1", "--C", "3,3,3,3,3,3,3"), "finite"),
         (("evaluate", "--coeffs", "optimal"), "invalid choice: 'optimal'"),
         (("evaluate", "--backend", "pinocchio"), "invalid choice: 'pinocchio'"),
-        (("evaluate", "--tf", "-3"), "positive finite number"),
+        (("evaluate", "--tf", "-3"), "expected a finite number > 0"),
         (("evaluate", "--samples", "1"), "integer >= 2"),
         (("evaluate", "--spring-stiffness", "abc"), "expected a number"),
         (("evaluate", "--no-spring", "--spring-stiffness", "3"), "not allowed with argument"),
