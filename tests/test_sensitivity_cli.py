@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 import pytest
 
-from baxter_jax import Evaluator, Task, params
+from baxter_jax import Evaluator, Task
 from baxter_jax.cli import main
 from baxter_jax.sensitivity import GradientResult, SobolResult
 from baxter_jax.sensitivity.analytic import ishigami_dgsm, ishigami_indices
@@ -188,7 +188,9 @@ def test_energy_outputs_written(tmp_path, grad_result, sobol_result, capsys):
         args = argparse.Namespace(
             method=method, function="energy", preset="paper", seed=0, n_bootstrap=20
         )
-        rec = build_record(args, result, _FakeEvaluator(), wall_s=1.0)
+        rec = build_record(
+            args, result, Evaluator(Task(n_samples=121), dtype="float64"), wall_s=1.0
+        )
         json.dumps(rec)
         assert set(rec["claims"]) >= ({"total"} if method == "sobol" else {"raw_mean_abs"})
         files = write_outputs(tmp_path / method, rec, result, {"options": vars(args)})
@@ -206,14 +208,6 @@ def test_energy_outputs_written(tmp_path, grad_result, sobol_result, capsys):
         )
         rows = (tmp_path / method / "results.csv").read_text().splitlines()
         assert len(rows) == 15 and rows[1].startswith("B1,")
-
-
-class _FakeEvaluator:
-    """Only the settings that `build_record` reads."""
-
-    backend, dtype, energy_measure = "mjx", "float64", "abs"
-    task = Task(n_samples=121)
-    arm = params.ArmParams()
 
 
 def test_energy_sobol_end_to_end_cli(tmp_path, capsys):
