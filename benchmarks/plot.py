@@ -34,7 +34,8 @@ def main() -> None:
             key = (device, row["backend"], kind, row["dtype"])
             series.setdefault(key, []).append((row["batch"], row["trajectories_per_s"]))
     fig, ax = plt.subplots(figsize=(9, 6))
-    for (device, backend, kind, dtype), points in sorted(series.items()):
+    colors = plt.cm.tab20.colors
+    for i, ((device, backend, kind, dtype), points) in enumerate(sorted(series.items())):
         best: dict[int, float] = {}
         for batch, rate in points:  # best over chunk sizes and repeated records
             best[batch] = max(best.get(batch, 0.0), rate)
@@ -45,6 +46,7 @@ def main() -> None:
             [best[x] for x in xs],
             style,
             marker="o",
+            color=colors[i % len(colors)],
             label=f"{backend} {kind} {dtype} ({device})",
         )
     for i, (device, rate) in enumerate(sorted(baselines.items())):
