@@ -5,9 +5,6 @@ from __future__ import annotations
 import math
 
 import jax
-
-jax.config.update("jax_enable_x64", True)
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
