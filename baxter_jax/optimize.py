@@ -22,8 +22,14 @@ writes to its folder:
 Budgets. Defaults (``budget=None``): GA with the study's settings (population 200 in 4
 sub-populations, 140 generations, migration every 20: 200 x 141 = 28 200 evaluations with the
 initial population); CMA-ES with lambda = 64 for 440 generations (28 160 evaluations);
-multistart with 1 024 trial points, 32 local searches of at most 200 iterations (about 20 000
-evaluations plus gradients; it usually converges earlier). ``budget=N`` is a cap on evaluations
+multistart with 1 024 trial points, 32 local searches of at most 200 iterations with the
+Lewis-Overton Wolfe line search (about 2 300 evaluations and 1 300 gradients under ``paper``;
+it usually converges earlier). On a problem with a relaxation (``strict`` once
+:func:`~baxter_jax.problem.make_problem` gives it the energy alone on the same box), CMA-ES
+spends at most 40 % of its generations and the multistart at most half of its iterations on
+the relaxation first and then restart on the problem from its solution (about 7 700
+evaluations and 4 100 gradients for the multistart); see :mod:`baxter_jax.optim.cmaes` and
+:mod:`baxter_jax.optim.multistart`. ``budget=N`` is a cap on evaluations
 (a gradient counts as one evaluation): it sets the GA's and CMA-ES's ``max_generations`` to the
 most generations that fit in N (unless ``max_generations`` is given in ``options``; the GA's
 mutation schedule then ends at the budget) and stops a run after the first step at which the
@@ -70,15 +76,26 @@ __all__ = [
 
 METHODS = {"ga": ga, "cmaes": cmaes, "multistart": multistart}
 # Runner defaults on top of each module's Config defaults (the GA's are the study's settings).
+# CMA-ES and the multistart solve a problem's relaxation first (strict: the energy without its
+# penalty, whose feasible optimum has a narrow basin); the multistart's Wolfe line search lets
+# BFGS cross the penalty's kinks.
 DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
     "ga": {},
-    "cmaes": {"population_size": 64, "max_generations": 440, "tolfun": 1e-6, "tolx": 1e-6},
+    "cmaes": {
+        "population_size": 64,
+        "max_generations": 440,
+        "tolfun": 1e-6,
+        "tolx": 1e-6,
+        "relaxed_fraction": 0.4,
+    },
     "multistart": {
         "n_starts": 32,
         "n_sobol": 512,
         "n_uniform": 512,
         "max_iterations": 200,
         "iterations_per_step": 5,
+        "line_search": "wolfe",
+        "relaxed_fraction": 0.5,
     },
 }
 REFERENCE_SETS = ("nominal", "paper-ga", "paper-gs")

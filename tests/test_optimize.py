@@ -8,6 +8,8 @@ one cached problem, so their jitted steps compile once.
 from __future__ import annotations
 
 import csv
+import dataclasses
+import importlib
 import io
 import itertools
 import json
@@ -151,6 +153,35 @@ def test_resume_equals_uninterrupted_run(ev, paper_runs, tmp_path):
     # resuming a finished run changes nothing (the budget was reached: no extra step)
     again = _run("ga", ev, resume_dir=tmp_path / "ga")
     assert again["B"] == full["B"] and again["evaluations"] == full["evaluations"]
+
+
+@pytest.fixture
+def strict_relaxed(ev, monkeypatch):
+    """The runner's strict problem with the energy alone (same box) as its relaxation."""
+    from baxter_jax.problem import Formulation, make_problem
+
+    runner = importlib.import_module("baxter_jax.optimize")  # the module, not the function
+    formulation = Formulation("strict")
+    problem = make_problem(formulation, ev)
+    if problem.relaxation is None:
+        problem = dataclasses.replace(problem, relaxation=make_problem("paper", ev))
+    monkeypatch.setitem(runner._PROBLEMS, (id(ev), formulation), (ev, problem))
+    return problem
+
+
+@pytest.mark.parametrize("method", ["cmaes", "multistart"])
+def test_resume_across_the_relaxation_restart(ev, strict_relaxed, tmp_path, method):
+    full = _run(method, ev, preset="strict", out_dir=tmp_path / "full", checkpoint_every=1)
+    with open(tmp_path / "full" / "history.csv") as fh:
+        best = [float(r["best_energy_J"]) for r in csv.DictReader(fh)]
+    relaxed_steps = sum(b == np.inf for b in best)  # the strict objective is unknown until then
+    assert 0 < relaxed_steps < len(best) and np.all(np.isfinite(best[relaxed_steps:]))
+    part = _run(method, ev, preset="strict", out_dir=tmp_path / "part", max_steps=relaxed_steps)
+    assert not part["complete"] and part["objective_J"] == np.inf
+    resumed = _run(method, ev, preset="strict", resume_dir=tmp_path / "part")
+    assert resumed["complete"] and resumed["steps"] == full["steps"]
+    for key in ("B", "C", "best_energy_J", "objective_J", "evaluations", "gradient_evaluations"):
+        assert resumed[key] == full[key], key
 
 
 def _main(capsys, *args):

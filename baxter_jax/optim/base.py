@@ -189,6 +189,11 @@ class BoxProblem:
         names: optional names of the d variables.
         compiler_options: optional XLA compiler options for every jitted optimizer function
             that traces ``fun`` (e.g. :func:`baxter_jax.cpu_compiler_options` for MJX on CPU).
+        relaxation: optional problem with the same box and scale whose objective drops the
+            constraints that ``fun`` penalizes (e.g. the energy without the strict penalty).
+            CMA-ES and the multistart (``relaxed_fraction > 0``) solve it first and start on
+            ``fun`` from its solution (a two-stage penalty continuation); the GA ignores it.
+            It may not have a relaxation of its own.
 
     Hashing is by identity, so a problem can be a static argument of ``jax.jit``.
     """
@@ -200,6 +205,7 @@ class BoxProblem:
     scale: np.ndarray | None = None
     names: tuple[str, ...] = ()
     compiler_options: Mapping[str, Any] | None = None
+    relaxation: BoxProblem | None = None
 
     def __post_init__(self) -> None:
         lower = np.array(self.lower, dtype=np.float64)
@@ -235,6 +241,19 @@ class BoxProblem:
             isinstance(options, Mapping) and all(isinstance(k, str) for k in options)
         ):
             raise TypeError(f"compiler_options must be a mapping with str keys, got {options!r}")
+        relaxed = self.relaxation
+        if relaxed is not None:
+            if not isinstance(relaxed, BoxProblem) or relaxed.relaxation is not None:
+                raise TypeError(
+                    f"relaxation must be a BoxProblem without a relaxation of its own, got "
+                    f"{relaxed!r}"
+                )
+            same = relaxed.lower.shape == lower.shape and all(
+                np.array_equal(a, b)
+                for a, b in ((relaxed.lower, lower), (relaxed.upper, upper), (relaxed.scale, scale))
+            )
+            if not same:
+                raise ValueError("relaxation must have the same bounds and scale as the problem")
         for arr in (lower, upper, scale):
             arr.setflags(write=False)
         object.__setattr__(self, "lower", lower)

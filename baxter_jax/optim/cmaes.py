@@ -26,6 +26,18 @@ Initial distribution: mean = box centre (or ``x0``), ``sigma = sigma0 * mean(wid
 the current values and of the best values of the last ``10 + ceil(30 d / lambda)`` generations),
 ``tolx`` (``sigma * max(sqrt(diag C), |p_c|) < tolx``, scaled variables), ``conditioncov``
 (condition number of C above ``condition_limit``), non-finite state, or ``max_generations``.
+
+Relaxation first (``relaxed_fraction > 0`` and a problem with a ``relaxation``, e.g. the
+``strict`` preset's energy without its penalty): a two-stage penalty continuation (the
+sequential penalty method of Fiacco & McCormick with the weights 0 and the problem's own). The
+run starts on the relaxation; when one of the stopping criteria above fires there, at the latest
+after ``relaxed_fraction * max_generations`` generations, it restarts on the problem itself with
+a fresh distribution (``sigma0 = restart_sigma0``, paths and covariance reset) centred on the
+relaxation's best point, for the remaining generations. Under an exact penalty the feasible
+optimum beside an infeasible low-energy region (the strict preset's arrival-limited strip next
+to the slow box corner) has a basin that CMA-ES from the box centre almost never enters; the
+relaxation's optimum lies in it. ``best_f`` is a value of the problem itself, +inf before the
+restart.
 """
 
 from __future__ import annotations
@@ -65,7 +77,15 @@ __all__ = [
 
 RUNNING, MAX_GENERATIONS, TOLFUN, TOLX, CONDITION, NUMERICS = range(6)
 # Hyperparameters passed to the jitted step as traced values (changing them does not recompile).
-DYNAMIC = ("max_generations", "tolfun", "tolx", "condition_limit", "sigma0")
+DYNAMIC = (
+    "max_generations",
+    "tolfun",
+    "tolx",
+    "condition_limit",
+    "sigma0",
+    "relaxed_fraction",
+    "restart_sigma0",
+)
 REASONS = {
     RUNNING: "running",
     MAX_GENERATIONS: "maximum number of generations reached",
@@ -91,6 +111,10 @@ class Config:
         tolfun_window: generations of best values in the tolfun test; ``None`` =
             ``10 + ceil(30 d / lambda)``.
         condition_limit: stop when the covariance's condition number exceeds this.
+        relaxed_fraction: on a problem with a ``relaxation``, at most this fraction of
+            ``max_generations`` is spent on the relaxation (it ends earlier when one of the
+            stopping criteria above fires on it); 0 skips the relaxation.
+        restart_sigma0: ``sigma0`` of the restart on the problem from the relaxation's best point.
     """
 
     population_size: int | None = None
@@ -102,6 +126,8 @@ class Config:
     tolx: float = 1e-11
     tolfun_window: int | None = None
     condition_limit: float = 1e14
+    relaxed_fraction: float = 0.0
+    restart_sigma0: float = 0.1
 
     def __post_init__(self) -> None:
         if self.population_size is not None:
@@ -118,6 +144,8 @@ class Config:
         if self.tolfun_window is not None:
             check_range("tolfun_window", self.tolfun_window, 1, None, integer=True)
         check_range("condition_limit", self.condition_limit, 1.0, None, low_open=True)
+        check_range("relaxed_fraction", self.relaxed_fraction, 0.0, 1.0, high_open=True)
+        check_range("restart_sigma0", self.restart_sigma0, 0.0, None, low_open=True)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Config:
@@ -207,9 +235,13 @@ class State:
         sigma: () global step size.
         cov: (d, d) covariance matrix C.
         p_sigma, p_c: (d,) evolution paths.
-        generation: () int32 generations done.
-        n_fev: () int32 objective evaluations.
-        best_x: (d,) best evaluated point (in the box), best_f: () its value.
+        generation: () int32 generations done (both phases).
+        n_fev: () int32 objective evaluations (both phases).
+        best_x: (d,) best evaluated point of the problem (in the box), best_f: () its value
+            (+inf while on the relaxation).
+        phase: () int32, 0 on the problem's relaxation, 1 on the problem itself.
+        phase_generation: () int32 generations done in the current phase.
+        relaxed_x: (d,) best point of the relaxation, relaxed_f: () its relaxed value.
         values: (lambda,) objective values of the last generation (+inf before the first).
         best_history: (window,) best value of each of the last generations (NaN before).
         stop_code: () int32, 0 while running (see ``REASONS``).
@@ -225,9 +257,18 @@ class State:
     n_fev: jax.Array
     best_x: jax.Array
     best_f: jax.Array
+    phase: jax.Array
+    phase_generation: jax.Array
+    relaxed_x: jax.Array
+    relaxed_f: jax.Array
     values: jax.Array
     best_history: jax.Array
     stop_code: jax.Array
+
+
+def _relaxes(problem: BoxProblem, config: Config) -> bool:
+    """Whether a run starts on ``problem.relaxation``."""
+    return problem.relaxation is not None and config.relaxed_fraction > 0
 
 
 def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> State:
@@ -245,28 +286,44 @@ def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> S
                 f"x0 must be {problem.dim} values inside [lower, upper], got {list(config.x0)}"
             )
         mean = box_transform_inverse(problem.to_scaled(jnp.asarray(x0, dt)), lower, upper)
-    width = upper - lower
-    ref = jnp.mean(width)
+    start = box_transform(mean, lower, upper)
     return State(
         key=as_raw_key(key),
-        mean=mean,
-        sigma=jnp.asarray(config.sigma0 * ref, dt),
-        cov=jnp.diag((width / ref) ** 2),
-        p_sigma=jnp.zeros(problem.dim, dt),
-        p_c=jnp.zeros(problem.dim, dt),
         generation=jnp.int32(0),
         n_fev=jnp.int32(0),
-        best_x=box_transform(mean, lower, upper),
+        best_x=start,
         best_f=jnp.asarray(jnp.inf, dt),
+        phase=jnp.int32(0 if _relaxes(problem, config) else 1),
+        relaxed_x=start,
+        relaxed_f=jnp.asarray(jnp.inf, dt),
         values=jnp.full((c.lam,), jnp.inf, dt),
-        best_history=jnp.full((c.window,), jnp.nan, dt),
         stop_code=jnp.int32(RUNNING),
+        **_distribution(mean, jnp.asarray(config.sigma0, dt), lower, upper, c.window),
     )
 
 
+def _distribution(
+    mean: jax.Array, sigma0: jax.Array, lower: jax.Array, upper: jax.Array, window: int
+) -> dict[str, jax.Array]:
+    """A fresh search distribution at genotype ``mean``: the State fields a (re)start resets."""
+    width = upper - lower
+    ref = jnp.mean(width)
+    zeros = jnp.zeros_like(mean)
+    return {
+        "mean": mean,
+        "sigma": sigma0 * ref,
+        "cov": jnp.diag((width / ref) ** 2),
+        "p_sigma": zeros,
+        "p_c": zeros,
+        "phase_generation": jnp.int32(0),
+        "best_history": jnp.full((window,), jnp.nan, mean.dtype),
+    }
+
+
 def _generation(
-    state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config
+    state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config, relaxed: bool
 ) -> State:
+    """One generation on ``problem`` (``relaxed=False``) or on its relaxation (``relaxed=True``)."""
     c = constants(problem.dim, config)
     lower, upper = problem.scaled_bounds()
     dt = lower.dtype
@@ -279,7 +336,7 @@ def _generation(
     y = (z * scales) @ basis.T
     x = state.mean + state.sigma * y
     x_eval = box_transform(x, lower, upper)
-    f = problem.eval_scaled(x_eval)
+    f = (problem.relaxation if relaxed else problem).eval_scaled(x_eval)
     order = jnp.argsort(f, stable=True)
     y_sel = y[order[: c.mu]]
     y_w = weights @ y_sel
@@ -289,9 +346,10 @@ def _generation(
         c.c_sigma * (2 - c.c_sigma) * c.mu_eff
     ) * inv_sqrt_y
     generation = state.generation + 1
+    phase_generation = state.phase_generation + 1
     norm_ps = jnp.linalg.norm(p_sigma)
     h_sigma = (
-        norm_ps / jnp.sqrt(1 - (1 - c.c_sigma) ** (2.0 * generation))
+        norm_ps / jnp.sqrt(1 - (1 - c.c_sigma) ** (2.0 * phase_generation))
         < (1.4 + 2 / (problem.dim + 1)) * c.chi_n
     ).astype(dt)
     p_c = (1 - c.c_c) * state.p_c + h_sigma * math.sqrt(c.c_c * (2 - c.c_c) * c.mu_eff) * y_w
@@ -306,13 +364,20 @@ def _generation(
     sigma = state.sigma * jnp.exp(c.c_sigma / c.d_sigma * (norm_ps / c.chi_n - 1))
 
     gen_best = f[order[0]]
-    better = gen_best < state.best_f
-    best_x = jnp.where(better, x_eval[order[0]], state.best_x)
-    best_f = jnp.where(better, gen_best, state.best_f)
+    if relaxed:
+        better = gen_best < state.relaxed_f
+        relaxed_x = jnp.where(better, x_eval[order[0]], state.relaxed_x)
+        relaxed_f = jnp.where(better, gen_best, state.relaxed_f)
+        best_x, best_f = state.best_x, state.best_f
+    else:
+        better = gen_best < state.best_f
+        best_x = jnp.where(better, x_eval[order[0]], state.best_x)
+        best_f = jnp.where(better, gen_best, state.best_f)
+        relaxed_x, relaxed_f = state.relaxed_x, state.relaxed_f
     history = jnp.roll(state.best_history, -1).at[-1].set(gen_best)
 
     span = jnp.maximum(jnp.max(history), jnp.max(f)) - jnp.minimum(jnp.min(history), jnp.min(f))
-    tolfun = (generation >= c.window) & (span < hyper["tolfun"])
+    tolfun = (phase_generation >= c.window) & (span < hyper["tolfun"])
     tolx = jnp.all(sigma * jnp.sqrt(jnp.diag(cov)) < hyper["tolx"]) & jnp.all(
         sigma * jnp.abs(p_c) < hyper["tolx"]
     )
@@ -324,7 +389,7 @@ def _generation(
         RUNNING,
     ).astype(jnp.int32)
     # A non-finite update is not applied, so the state stays usable.
-    return State(
+    new = State(
         key=key,
         mean=jnp.where(finite, mean, state.mean),
         sigma=jnp.where(finite, sigma, state.sigma),
@@ -335,20 +400,49 @@ def _generation(
         n_fev=state.n_fev + c.lam,
         best_x=best_x,
         best_f=best_f,
+        phase=state.phase,
+        phase_generation=phase_generation,
+        relaxed_x=relaxed_x,
+        relaxed_f=relaxed_f,
         values=f,
         best_history=history,
         stop_code=stop,
     )
+    if not relaxed:
+        return new
+    # The relaxation ends on its own criterion or its share of the generations; the problem
+    # itself then restarts from the relaxation's best point.
+    limit = jnp.floor(hyper["relaxed_fraction"] * hyper["max_generations"]).astype(jnp.int32)
+    switch = (stop != RUNNING) & (stop != MAX_GENERATIONS) | (generation >= limit)
+    switch = switch & (generation < hyper["max_generations"])
+    restart = new.replace(
+        phase=jnp.int32(1),
+        values=jnp.full_like(f, jnp.inf),
+        stop_code=jnp.int32(RUNNING),
+        **_distribution(
+            box_transform_inverse(relaxed_x, lower, upper),
+            hyper["restart_sigma0"].astype(dt),
+            lower,
+            upper,
+            c.window,
+        ),
+    )
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(switch, a, b), restart, new)
 
 
 @problem_jit
 def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
-    return jax.lax.cond(
-        state.stop_code != RUNNING,
-        lambda s: s,
-        lambda s: _generation(s, hyper, problem, config),
-        state,
-    )
+    def advance(s: State) -> State:
+        if problem.relaxation is None:
+            return _generation(s, hyper, problem, config, relaxed=False)
+        return jax.lax.cond(
+            s.phase == 0,
+            lambda s: _generation(s, hyper, problem, config, relaxed=True),
+            lambda s: _generation(s, hyper, problem, config, relaxed=False),
+            s,
+        )
+
+    return jax.lax.cond(state.stop_code != RUNNING, lambda s: s, advance, state)
 
 
 def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
@@ -359,10 +453,13 @@ def step(state: State, problem: BoxProblem, config: Config | None = None) -> Sta
 
 @jax.jit
 def metrics(state: State) -> dict[str, jax.Array]:
-    """History fields: best_f, mean_f (mean of the last generation's finite values), n_fev, ..."""
+    """History fields: best_f, mean_f (mean of the last generation's finite values), n_fev, ...
+
+    Both are values of the problem itself: +inf while the run is on its relaxation.
+    """
     return {
         "best_f": state.best_f,
-        "mean_f": finite_mean(state.values),
+        "mean_f": jnp.where(state.phase == 0, jnp.inf, finite_mean(state.values)),
         "n_fev": state.n_fev,
         "n_gev": jnp.int32(0),
         "stopped": state.stop_code != RUNNING,
@@ -370,16 +467,22 @@ def metrics(state: State) -> dict[str, jax.Array]:
 
 
 def result(state: State, problem: BoxProblem, config: Config | None = None) -> Result:
-    """Best evaluated point (original variables, inside the box) and the stopping status."""
+    """Best evaluated point (original variables, inside the box) and the stopping status.
+
+    While the run is still on the relaxation, ``x`` is the relaxation's best point and ``fun``
+    is +inf (no point of the problem itself has been evaluated yet).
+    """
     code = int(state.stop_code)
+    relaxed = int(state.phase) == 0
+    reason = REASONS[code] + (" (on the relaxation)" if relaxed else "")
     return Result(
-        x=np.asarray(problem.to_original(state.best_x)),
+        x=np.asarray(problem.to_original(state.relaxed_x if relaxed else state.best_x)),
         fun=float(state.best_f),
         n_fev=int(state.n_fev),
         n_gev=0,
         n_steps=int(state.generation),
         stopped=code != RUNNING,
-        reason=REASONS[code],
+        reason=reason,
     )
 
 

@@ -80,3 +80,41 @@ def nan_sphere() -> BoxProblem:
         return jnp.where(x[:, 0] > 0, jnp.nan, f)
 
     return BoxProblem(np.full(D, -3.0), np.full(D, 3.0), fun)
+
+
+# A linear constraint t_0 + t_1 >= CUT (t = box fractions) cutting off the interior optimum
+# CENTER_IN, handled by the exact penalty 100 * (v + v**2) of v = max(0, (CUT - t_0 - t_1) / CUT)
+# as the strict preset handles its constraints. The constrained optimum is the projection of
+# FRACTIONS_IN onto the constraint (t_0 and t_1 move up by the same amount, inside the box).
+CUT = 1.2
+SHIFT = (CUT - FRACTIONS_IN[0] - FRACTIONS_IN[1]) / 2
+SOLUTION_CUT = CENTER_IN + SHIFT * np.eye(D)[:2].sum(axis=0) * WIDTH
+
+
+def _fractions(x: jax.Array) -> jax.Array:
+    return (x - jnp.asarray(LOWER)) / jnp.asarray(WIDTH)
+
+
+def cut_energy(x: jax.Array) -> jax.Array:
+    """The unconstrained objective: sum((t - FRACTIONS_IN)^2) of the box fractions t."""
+    return jnp.sum((_fractions(x) - jnp.asarray(FRACTIONS_IN)) ** 2, axis=-1)
+
+
+def cut_penalized(x: jax.Array) -> jax.Array:
+    """cut_energy plus the exact penalty of the constraint t_0 + t_1 >= CUT."""
+    t = _fractions(x)
+    v = jnp.maximum(0.0, (CUT - t[:, 0] - t[:, 1]) / CUT)
+    return cut_energy(x) + 100.0 * (v + v * v)
+
+
+@functools.cache
+def cut_sphere() -> BoxProblem:
+    """The penalized problem alone (no relaxation)."""
+    return BoxProblem(LOWER, UPPER, cut_penalized, scale=SCALE)
+
+
+@functools.cache
+def cut_sphere_relaxed() -> BoxProblem:
+    """The penalized problem with the unconstrained sphere as its relaxation."""
+    relaxation = BoxProblem(LOWER, UPPER, cut_energy, scale=SCALE)
+    return BoxProblem(LOWER, UPPER, cut_penalized, scale=SCALE, relaxation=relaxation)

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from optim_problems import D, nan_sphere, rastrigin, sphere_in
+from optim_problems import D, cut_sphere_relaxed, nan_sphere, rastrigin, sphere_in
 
 from baxter_jax.optim import BoxProblem, cmaes, ga, load_state, multistart, run, save_state
 from baxter_jax.optim.base import reflect_into_box
@@ -19,6 +19,18 @@ CASES = {
     "ga": (ga, sphere_in, ga.Config(), 30, 13),
     "cmaes": (cmaes, sphere_in, cmaes.Config(), 60, 25),
     "multistart": (multistart, rastrigin, multistart.Config(iterations_per_step=2), 6, 3),
+}
+# Runs that restart from the relaxation's solution at step `switch`: (module, config, total
+# steps, interruption step, switch); the checkpoint before the switch is resumed across it.
+RELAXED = {
+    "cmaes": (cmaes, cmaes.Config(max_generations=40, relaxed_fraction=0.4), 40, 15, 16),
+    "multistart": (
+        multistart,
+        multistart.Config(line_search="wolfe", relaxed_fraction=0.5, iterations_per_step=2),
+        20,
+        3,
+        3,
+    ),
 }
 
 
@@ -57,6 +69,13 @@ def test_box_problem_validation() -> None:
         BoxProblem(lo, hi, 3.0)  # type: ignore[arg-type]
     p = BoxProblem(lo, hi, _sphere, scale=[2.0, 4.0, 8.0])
     assert p.dim == 3 and p.names == ()
+    with pytest.raises(ValueError, match="same bounds and scale"):
+        BoxProblem(lo, hi, _sphere, relaxation=p)
+    with pytest.raises(TypeError, match="relaxation must be a BoxProblem without a relaxation"):
+        BoxProblem(lo, hi, _sphere, relaxation=_sphere)  # type: ignore[arg-type]
+    nested = BoxProblem(lo, hi, _sphere, scale=[2.0, 4.0, 8.0], relaxation=p)
+    with pytest.raises(TypeError, match="without a relaxation of its own"):
+        BoxProblem(lo, hi, _sphere, scale=[2.0, 4.0, 8.0], relaxation=nested)
     np.testing.assert_array_equal(p.scaled_bounds()[1], [2.0, 4.0, 8.0])
 
 
@@ -137,6 +156,49 @@ def test_resume_is_bit_identical(name: str, tmp_path: Path) -> None:
     # A checkpoint of another configuration is refused.
     with pytest.raises(ValueError, match="checkpoint in"):
         run(mod, jax.random.PRNGKey(8), problem, cfg, max_steps=total, checkpoint_dir=ckpt)
+
+
+@pytest.mark.parametrize("name", list(RELAXED))
+def test_resume_across_the_relaxation_restart(name: str, tmp_path: Path) -> None:
+    mod, cfg, total, cut, switch = RELAXED[name]
+    problem, key = cut_sphere_relaxed(), jax.random.PRNGKey(5)
+    phases = []
+    full = run(
+        mod,
+        key,
+        problem,
+        cfg,
+        max_steps=total,
+        callback=lambda step, state, record: phases.append(int(state.phase)) and None,
+    )
+    assert phases.index(1) + 1 == switch  # the step that restarted on the problem itself
+    assert np.all(np.isinf(full.history["best_f"][: switch - 1]))
+
+    class Interrupt(Exception):
+        pass
+
+    def crash(step: int, state, record) -> None:
+        if step == cut:
+            raise Interrupt
+
+    ckpt = tmp_path / name
+    with pytest.raises(Interrupt):
+        run(
+            mod,
+            key,
+            problem,
+            cfg,
+            max_steps=total,
+            callback=crash,
+            checkpoint_dir=ckpt,
+            checkpoint_every=2,
+        )
+    saved = load_state(ckpt / "state.npz", full.state)
+    assert int(saved.phase) == 0  # the checkpoint is from the relaxation stage
+    resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=ckpt, checkpoint_every=2)
+    assert _leaves_equal(resumed.state, full.state)
+    for field in ("step", "best_f", "mean_f", "n_fev", "n_gev"):
+        np.testing.assert_array_equal(resumed.history[field], full.history[field])
 
 
 @pytest.mark.parametrize("name", list(CASES))

@@ -1,4 +1,4 @@
-"""CMA-ES: defaults, box transformation, accuracy on analytic problems."""
+"""CMA-ES: defaults, box transformation, accuracy on analytic problems, the relaxation stage."""
 
 from __future__ import annotations
 
@@ -13,9 +13,13 @@ from optim_problems import (
     ACTIVE_LOW,
     CENTER_IN,
     LOWER,
+    SOLUTION_CUT,
     SOLUTION_OUT,
     UPPER,
     WIDTH,
+    cut_energy,
+    cut_sphere,
+    cut_sphere_relaxed,
     rastrigin,
     sphere_in,
     sphere_out,
@@ -99,3 +103,55 @@ def test_x0_and_bad_configs() -> None:
         cmaes.Config(population_size=10, mu=11)
     with pytest.raises(ValueError, match="unknown"):
         cmaes.Config.from_dict({"lambda": 10})
+    with pytest.raises(ValueError, match=r"relaxed_fraction must be a number in \[0.0, 1.0\)"):
+        cmaes.Config(relaxed_fraction=1.0)
+    with pytest.raises(ValueError, match=r"restart_sigma0 must be a number in \(0.0, inf\)"):
+        cmaes.Config(restart_sigma0=0.0)
+
+
+F_CUT = float(cut_energy(jnp.asarray(SOLUTION_CUT)[None])[0])
+
+
+@pytest.mark.parametrize("relaxed", [False, True], ids=["penalty", "relaxation-first"])
+def test_linear_constraint_by_exact_penalty(relaxed: bool) -> None:
+    """The penalized minimum is the constrained one (the projection onto the constraint)."""
+    problem = cut_sphere_relaxed() if relaxed else cut_sphere()
+    cfg = cmaes.Config(max_generations=1000, relaxed_fraction=0.4)
+    out = run(cmaes, jax.random.PRNGKey(3), problem, cfg, max_steps=1000)
+    r = out.result
+    assert r.fun == pytest.approx(F_CUT, rel=1e-5)
+    assert np.max(np.abs(r.x - SOLUTION_CUT) / WIDTH) < 3e-3
+    best = out.history["best_f"]
+    relaxed_steps = int(np.sum(~np.isfinite(best)))  # best_f is of the problem: inf before it
+    assert (relaxed_steps > 0) == relaxed and relaxed_steps <= 0.4 * cfg.max_generations
+    assert np.all(np.diff(best[relaxed_steps:]) <= 0)
+    assert r.n_fev == 11 * r.n_steps and int(out.state.phase) == 1
+
+
+def test_relaxation_stage_and_restart() -> None:
+    problem = cut_sphere_relaxed()
+    cfg = cmaes.Config(max_generations=100, relaxed_fraction=0.3, restart_sigma0=0.05)
+    state = cmaes.init(jax.random.PRNGKey(0), problem, cfg)
+    assert int(state.phase) == 0
+    for generation in range(1, 31):
+        state = cmaes.step(state, problem, cfg)
+        if int(state.phase) == 1:
+            break
+    # the relaxation's own stopping criteria do not fire this early: its share ends it
+    assert generation == 30 and int(state.phase_generation) == 0
+    assert float(state.best_f) == np.inf and np.isfinite(float(state.relaxed_f))
+    r = cmaes.result(state, problem, cfg)
+    assert r.fun == np.inf and r.reason == "running"
+    lower, upper = problem.scaled_bounds()
+    np.testing.assert_allclose(  # the restart is centred on the relaxation's best point
+        cmaes.box_transform(state.mean, lower, upper), state.relaxed_x, rtol=1e-12
+    )
+    np.testing.assert_allclose(float(state.sigma), 0.05 * float(jnp.mean(upper - lower)))
+    state = cmaes.step(state, problem, cfg)
+    assert np.isfinite(float(state.best_f)) and int(state.phase_generation) == 1
+    # relaxed_fraction = 0 ignores the relaxation: the run is the penalized problem's own
+    plain = cmaes.Config(max_generations=100, relaxed_fraction=0.0)
+    a = run(cmaes, jax.random.PRNGKey(1), cut_sphere_relaxed(), plain, max_steps=5).state
+    b = run(cmaes, jax.random.PRNGKey(1), cut_sphere(), plain, max_steps=5).state
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)

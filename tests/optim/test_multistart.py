@@ -1,4 +1,5 @@
-"""Multistart projected BFGS: screening, bounds, finite differences, lanes, distinct minima."""
+"""Multistart projected BFGS: screening, bounds, line searches, finite differences, lanes,
+distinct minima, the relaxation stage."""
 
 from __future__ import annotations
 
@@ -13,9 +14,13 @@ from optim_problems import (
     ACTIVE_LOW,
     CENTER_IN,
     LOWER,
+    SOLUTION_CUT,
     SOLUTION_OUT,
     UPPER,
     WIDTH,
+    cut_energy,
+    cut_sphere,
+    cut_sphere_relaxed,
     rastrigin,
     rastrigin_fun,
     sphere_in,
@@ -27,9 +32,13 @@ from baxter_jax.optim import BoxProblem, multistart, run
 D = 14
 EXACT = multistart.Config()
 FORWARD = multistart.Config(gradient="forward")
+WOLFE = multistart.Config(line_search="wolfe")
+WOLFE_FORWARD = multistart.Config(line_search="wolfe", gradient="forward")
+CONFIGS = [EXACT, FORWARD, WOLFE, WOLFE_FORWARD]
+IDS = ["exact", "forward", "wolfe-exact", "wolfe-forward"]
 
 
-@pytest.mark.parametrize("cfg", [EXACT, FORWARD], ids=["exact", "forward"])
+@pytest.mark.parametrize("cfg", CONFIGS, ids=IDS)
 def test_sphere_inside(cfg: multistart.Config) -> None:
     problem = sphere_in()
     out = run(multistart, jax.random.PRNGKey(0), problem, cfg, max_steps=20)
@@ -39,16 +48,17 @@ def test_sphere_inside(cfg: multistart.Config) -> None:
     assert len(r.minima) == 1 and len(r.minima[0].lanes) == cfg.n_starts
     assert r.n_fev == r.n_fev_trial + r.lane_fev.sum()
     assert r.n_fev_trial == 1024
-    if cfg.gradient == "forward":
-        trials = r.lane_fev - D * r.lane_gev  # a gradient costs d evaluations
-        assert np.all(trials >= r.lane_iterations)
-        assert np.all(trials <= cfg.max_line_search * r.lane_iterations)
+    fd = D if cfg.gradient == "forward" else 0
+    trials = r.lane_fev - fd * r.lane_gev  # a finite-difference gradient costs d evaluations
+    assert np.all(trials >= r.lane_iterations)
+    assert np.all(trials <= cfg.max_line_search * r.lane_iterations)
+    if cfg.line_search == "wolfe":  # gradients at the trials that pass Armijo (+1: the start)
+        assert np.all(r.lane_gev >= r.lane_iterations + 1) and np.all(r.lane_gev <= trials + 1)
     else:
-        assert np.all(r.lane_fev >= r.lane_iterations)
         assert np.all(r.lane_gev <= r.lane_iterations + 1)
 
 
-@pytest.mark.parametrize("cfg", [EXACT, FORWARD], ids=["exact", "forward"])
+@pytest.mark.parametrize("cfg", CONFIGS, ids=IDS)
 def test_sphere_outside_bounds_active(cfg: multistart.Config) -> None:
     problem = sphere_out()
     r = run(multistart, jax.random.PRNGKey(1), problem, cfg, max_steps=20).result
@@ -115,15 +125,16 @@ def himmelblau() -> BoxProblem:
     return BoxProblem(np.full(D, -5.0), np.full(D, 5.0), _tilted_himmelblau)
 
 
-def test_distinct_minima_sorted_and_stationary() -> None:
+@pytest.mark.parametrize("cfg", [EXACT, WOLFE], ids=["armijo", "wolfe"])
+def test_distinct_minima_sorted_and_stationary(cfg: multistart.Config) -> None:
     problem = himmelblau()
-    r = run(multistart, jax.random.PRNGKey(2), problem, EXACT, max_steps=30).result
+    r = run(multistart, jax.random.PRNGKey(2), problem, cfg, max_steps=30).result
     assert r.stopped
     values = [m.fun for m in r.minima]
     assert len(r.minima) == 4
     assert values == sorted(values) and values[0] == r.fun
     lanes = sorted(lane for m in r.minima for lane in m.lanes)
-    assert lanes == list(range(EXACT.n_starts))
+    assert lanes == list(range(cfg.n_starts))
     grad = jax.vmap(jax.grad(lambda x: _tilted_himmelblau(x[None])[0]))
     for m in r.minima:
         assert m.converged
@@ -181,3 +192,88 @@ def test_x0_is_lane_zero_and_bad_configs() -> None:
         multistart.Config(fd_step=0.0)
     with pytest.raises(ValueError, match="unknown"):
         multistart.Config.from_dict({"tol": 1e-3})
+    with pytest.raises(ValueError, match=r"line_search must be one of \['armijo', 'wolfe'\]"):
+        multistart.Config(line_search="exact")
+    with pytest.raises(ValueError, match=r"wolfe must be a number in \(0.0001, 1.0\), got 0.0001"):
+        multistart.Config(wolfe=1e-4)
+    with pytest.raises(ValueError, match=r"relaxed_fraction must be a number in \[0.0, 1.0\)"):
+        multistart.Config(relaxed_fraction=1.0)
+
+
+F_CUT = float(cut_energy(jnp.asarray(SOLUTION_CUT)[None])[0])
+
+
+@pytest.mark.parametrize("cfg", [EXACT, WOLFE], ids=["armijo", "wolfe"])
+def test_linear_constraint_by_exact_penalty(cfg: multistart.Config) -> None:
+    """Both line searches reach the kink of the exact penalty where the constrained minimum is."""
+    r = run(multistart, jax.random.PRNGKey(0), cut_sphere(), cfg, max_steps=40).result
+    assert r.stopped and r.fun == pytest.approx(F_CUT, rel=2e-5)
+    assert np.max(np.abs(r.x - SOLUTION_CUT) / WIDTH) < 3e-3
+
+
+def test_relaxation_first() -> None:
+    problem = cut_sphere_relaxed()
+    cfg = multistart.Config(line_search="wolfe", relaxed_fraction=0.5, iterations_per_step=2)
+    state = multistart.init(jax.random.PRNGKey(0), problem, cfg)
+    # the trial points are screened on the relaxation (the sphere without the penalty)
+    np.testing.assert_allclose(
+        state.f_start, cut_energy(problem.to_original(state.x_start)), rtol=1e-12
+    )
+    assert int(state.phase) == 0 and multistart.metrics(state)["best_f"] == np.inf
+    assert multistart.result(state, problem, cfg).reason == "running (on the relaxation)"
+    relaxed_steps = 0
+    while int(state.phase) == 0:
+        state = multistart.step(state, problem, cfg)
+        relaxed_steps += 1
+    assert relaxed_steps * cfg.iterations_per_step <= 0.5 * cfg.max_iterations
+    # every lane restarted on the problem from its end point on the relaxation, H fresh
+    assert bool(jnp.all(state.fresh)) and bool(jnp.all(state.lane_stop == multistart.RUNNING))
+    np.testing.assert_allclose(state.f, problem.fun(problem.to_original(state.x)), rtol=1e-12)
+    out = run(multistart, jax.random.PRNGKey(0), problem, cfg, max_steps=100)
+    r = out.result
+    assert r.stopped and r.fun == pytest.approx(F_CUT, rel=2e-5)
+    assert np.max(np.abs(r.x - SOLUTION_CUT) / WIDTH) < 3e-3
+    assert int(out.state.clock) <= cfg.max_iterations
+    assert r.n_fev == r.n_fev_trial + r.lane_fev.sum() and np.all(r.lane_gev >= 2)
+
+
+def _narrow_wall_well(x: jax.Array) -> jax.Array:
+    """A deep broad well at the corner (0, 0) of (x0, x1), a shallow minimum at (1, 1)."""
+    u, v = x[:, 0], x[:, 1]
+    return (
+        0.25 * (2 - u - v)
+        - jnp.exp(-(u**2 + v**2) / 0.16)
+        + jnp.sum(10 * (x[:, 2:] - 0.5) ** 2, axis=-1)
+    )
+
+
+def _walled(x: jax.Array) -> jax.Array:
+    """The well cut off by x0 + x1 >= 0.4 (exact penalty): a narrow basin along the wall."""
+    v = jnp.maximum(0.0, (0.4 - x[:, 0] - x[:, 1]) / 0.4)
+    return _narrow_wall_well(x) + 100.0 * (v + v * v)
+
+
+@functools.cache
+def walled_well() -> tuple[BoxProblem, BoxProblem]:
+    relaxation = BoxProblem(np.zeros(D), np.ones(D), _narrow_wall_well)
+    return (
+        BoxProblem(np.zeros(D), np.ones(D), _walled),
+        BoxProblem(np.zeros(D), np.ones(D), _walled, relaxation=relaxation),
+    )
+
+
+def test_relaxation_finds_the_narrow_basin_beside_the_wall() -> None:
+    """The screening on the penalized problem misses the wall's basin; on the relaxation not."""
+    plain, relaxed = walled_well()
+    wall_optimum = float(_narrow_wall_well(jnp.full((1, D), 0.5).at[0, :2].set(0.2))[0])
+    cfg = multistart.Config(
+        n_starts=4, n_sobol=16, n_uniform=16, line_search="wolfe", relaxed_fraction=0.5
+    )
+    found = {}
+    for name, problem in (("plain", plain), ("relaxed", relaxed)):
+        values = [
+            run(multistart, jax.random.PRNGKey(seed), problem, cfg, max_steps=40).result.fun
+            for seed in range(6)
+        ]
+        found[name] = [v == pytest.approx(wall_optimum, abs=1e-4) for v in values]
+    assert all(found["relaxed"]) and not all(found["plain"]), found
