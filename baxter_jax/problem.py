@@ -215,6 +215,9 @@ def make_problem(
         return _chunked(jax.vmap(single_value_and_grad), x, grad_size, evaluator.mesh)
 
     lower, upper = formulation.bounds()
+    relaxation = None
+    if formulation.penalized:  # the same box without the penalty: the energy alone ('paper')
+        relaxation = make_problem("paper", evaluator, chunk_size=size, grad_chunk_size=grad_size)
     return BoxProblem(
         lower,
         upper,
@@ -223,4 +226,5 @@ def make_problem(
         scale=SCALE,
         names=VARIABLE_NAMES,
         compiler_options=cpu_compiler_options(evaluator.backend),
+        relaxation=relaxation,
     )
