@@ -227,4 +227,5 @@ def make_problem(
         names=VARIABLE_NAMES,
         compiler_options=cpu_compiler_options(evaluator.backend),
         relaxation=relaxation,
+        dtype=evaluator.dtype,
     )

@@ -319,3 +319,27 @@ def test_progress_bar_lines():
     assert (
         len(lines) == 2 and lines[0].startswith("cmaes 1/10") and lines[1].startswith("cmaes 3/10")
     )
+
+
+def test_float32_runs_do_not_depend_on_x64():
+    """A float32 run gives the same numbers, bit for bit, with jax_enable_x64 on (this session, as
+    in `reproduce`) and off (a subprocess, as in `baxter-jax optimize`): the optimizers' state,
+    draws and hyperparameters take the problem's dtype."""
+    code = f"""
+import json, sys
+from baxter_jax.optimize import evaluator_for, optimize
+small = json.loads(sys.argv[1])
+ev = evaluator_for(backend={FAST!r}, dtype="float32", n_samples={SAMPLES})
+out = {{m: optimize(m, "strict", 3, b, options=o, evaluator=ev, progress=False)
+        for m, (o, b) in small.items()}}
+print(json.dumps({{m: [r["best_energy_J"], r["B"], r["C"], r["evaluations"]] for m, r in out.items()}}))
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(SMALL)], capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    without_x64 = json.loads(proc.stdout.strip().splitlines()[-1])
+    ev32 = evaluator_for(backend=FAST, dtype="float32", n_samples=SAMPLES)
+    for method, (options, budget) in SMALL.items():
+        r = optimize(method, "strict", 3, budget, options=options, evaluator=ev32, progress=False)
+        assert [r["best_energy_J"], r["B"], r["C"], r["evaluations"]] == without_x64[method], method

@@ -87,19 +87,22 @@ def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
     return cls(**values)
 
 
-def split_config(config: Any, dynamic: Sequence[str]) -> tuple[Any, dict[str, jax.Array]]:
+def split_config(
+    config: Any, dynamic: Sequence[str], dtype: Any = None
+) -> tuple[Any, dict[str, jax.Array]]:
     """Split a config into a canonical static part and traced hyperparameters.
 
     The ``dynamic`` fields become jax scalars (so changing them does not recompile a jitted
-    step) and are reset to their class defaults in the returned static config, which is the
-    hashable key of the compilation cache.
+    step), int32 or ``dtype`` (default: the JAX default float), and are reset to their class
+    defaults in the returned static config, which is the hashable key of the compilation cache.
     """
+    dtype = float if dtype is None else dtype
     defaults = type(config)()
     static = dataclasses.replace(config, **{k: getattr(defaults, k) for k in dynamic})
     hyper = {}
     for k in dynamic:
         v = getattr(config, k)
-        hyper[k] = jnp.asarray(v, jnp.int32 if isinstance(v, (int, np.integer)) else float)
+        hyper[k] = jnp.asarray(v, jnp.int32 if isinstance(v, (int, np.integer)) else dtype)
     return static, hyper
 
 
@@ -194,6 +197,9 @@ class BoxProblem:
             CMA-ES and the multistart (``relaxed_fraction > 0``) solve it first and start on
             ``fun`` from its solution (a two-stage penalty continuation); the GA ignores it.
             It may not have a relaxation of its own.
+        dtype: optional float dtype of the optimizers' state (bounds, points, draws); default
+            the JAX default float dtype. Give the objective's dtype so that a float32 problem
+            runs the same (bit for bit) whether or not ``jax_enable_x64`` is on.
 
     Hashing is by identity, so a problem can be a static argument of ``jax.jit``.
     """
@@ -206,6 +212,7 @@ class BoxProblem:
     names: tuple[str, ...] = ()
     compiler_options: Mapping[str, Any] | None = None
     relaxation: BoxProblem | None = None
+    dtype: Any = None
 
     def __post_init__(self) -> None:
         lower = np.array(self.lower, dtype=np.float64)
@@ -241,6 +248,11 @@ class BoxProblem:
             isinstance(options, Mapping) and all(isinstance(k, str) for k in options)
         ):
             raise TypeError(f"compiler_options must be a mapping with str keys, got {options!r}")
+        if self.dtype is not None:
+            dtype = np.dtype(self.dtype)
+            if dtype not in (np.float32, np.float64):
+                raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+            object.__setattr__(self, "dtype", dtype)
         relaxed = self.relaxation
         if relaxed is not None:
             if not isinstance(relaxed, BoxProblem) or relaxed.relaxation is not None:
@@ -267,9 +279,14 @@ class BoxProblem:
         """Number of variables d."""
         return int(self.lower.size)
 
+    @property
+    def float_dtype(self) -> Any:
+        """The optimizers' float dtype: ``dtype``, else the JAX default float dtype."""
+        return jnp.result_type(float) if self.dtype is None else jnp.dtype(self.dtype)
+
     def scaled_bounds(self) -> tuple[jax.Array, jax.Array]:
-        """(d,) lower and upper bounds in scaled variables, in the default float dtype."""
-        dt = jnp.result_type(float)
+        """(d,) lower and upper bounds in scaled variables, in :attr:`float_dtype`."""
+        dt = self.float_dtype
         return (jnp.asarray(self.lower * self.scale, dt), jnp.asarray(self.upper * self.scale, dt))
 
     def to_original(self, z: jax.Array) -> jax.Array:

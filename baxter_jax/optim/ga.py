@@ -356,7 +356,7 @@ def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config
 
 def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
     """One generation (jitted; a stopped state is returned unchanged)."""
-    static, hyper = split_config(config or Config(), DYNAMIC)
+    static, hyper = split_config(config or Config(), DYNAMIC, problem.float_dtype)
     return _step(state, hyper, problem=problem, config=static)
 
 

@@ -342,10 +342,10 @@ def _projected_gradient_norm(z: jax.Array, g: jax.Array, lower: jax.Array, upper
     return jnp.max(jnp.abs(jnp.clip(z - g, lower, upper) - z), axis=-1)
 
 
-def _split(config: Config) -> tuple[Config, dict[str, jax.Array]]:
+def _split(config: Config, problem: BoxProblem) -> tuple[Config, dict[str, jax.Array]]:
     if config.fd_step is None:
-        config = dataclasses.replace(config, fd_step=_default_h(jnp.result_type(float)))
-    return split_config(config, DYNAMIC)
+        config = dataclasses.replace(config, fd_step=_default_h(problem.float_dtype))
+    return split_config(config, DYNAMIC, problem.float_dtype)
 
 
 def _relaxes(problem: BoxProblem, config: Config) -> bool:
@@ -416,7 +416,7 @@ def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> S
     else:
         chosen = jnp.argsort(f_trial, stable=True)[:n_keep]
     x, f = trial[chosen], f_trial[chosen]
-    static, hyper = _split(config)
+    static, hyper = _split(config, problem)
     lanes, fev = _start(x, f, hyper, problem=target, config=static)
     n = x.shape[0]
     return State(
@@ -693,7 +693,7 @@ def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config
 
 def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
     """``iterations_per_step`` iterations of every running lane (jitted; no-op once all stopped)."""
-    static, hyper = _split(config or Config())
+    static, hyper = _split(config or Config(), problem)
     return _step(state, hyper, problem=problem, config=static)
 
 
