@@ -8,12 +8,15 @@ and folds them into running sums (the trapezoid weights) and maxima, so only (ch
 are ever live and the loop body fuses. Measured on one H200 (float32, 1e6 candidates in chunks of
 131072, `benchmarks/time_loop.py`): K = 16-64 gives 1.65e6 trajectories/s against 3.8e5 for the
 vectorized path in the same run. On the CPU the vectorized path is faster, so it stays the default
-there. Padding samples (the last block) repeat t_f with weight 0: they change neither the sums nor
+there. The loop body is a `jax.checkpoint`: reverse mode stores only each iteration's carry
+(chunk x 7 x 3 numbers) and recomputes the block's points in the backward pass, so a gradient
+also keeps only (chunk x K) points live instead of every block's residuals. Padding samples (the last block) repeat t_f with weight 0: they change neither the sums nor
 the maxima.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -52,6 +55,7 @@ def reduce_over_time(
     """
     shape = (*batch_shape, 7)
 
+    @functools.partial(jax.checkpoint, prevent_cse=False)  # inside a loop CSE cannot hurt
     def body(i, carry):
         energy, peak_tau, peak_qd = carry
         power, tau, qd = point(t_blocks[i])

@@ -1,6 +1,8 @@
 """Variant study of the fused fast path: vectorized over time vs a loop over time blocks.
 
     python benchmarks/time_loop.py [--batch N] [--chunk N] [--blocks 1,8,64,1201] [--out FILE]
+    python benchmarks/time_loop.py --grad [--batch N] [--blocks 64,1201] [--grad-chunks 4096,32768]
+                                   [--grad-modes reverse,forward] [--out FILE]
 
 The default `Evaluator.report` evaluates all (candidate, sample) points of a chunk as one
 vectorized graph, which XLA splits into several kernels with (chunk x T) intermediates in device
@@ -9,6 +11,11 @@ memory. The variant here keeps the time samples in a `lax.fori_loop` over blocks
 peak maxima in the carry, so at most (chunk x K) points are live at a time. Both compute the same
 report; the script checks the energies agree (float32, relative) and times each K end to end on a
 chunked batch, as `Evaluator.evaluate` does. One JSON row per K.
+
+``--grad`` times `Evaluator.energy_and_grad` (value + exact gradient) instead, for every
+(K, grad chunk, grad mode), next to the default energy path in the same process, and checks each
+against the first variant's values and gradients. K >= T is the vectorized pass; the looped path's
+body is a `jax.checkpoint` (reverse mode keeps only the carry per iteration).
 """
 
 import argparse
@@ -49,8 +56,74 @@ def looped_energy(ev: Evaluator, B, C, block: int):
     return jax.lax.fori_loop(0, n_blocks, body, (zeros, jnp.zeros(B.shape, ev._jdtype)))
 
 
+def _timed(fn, repeats: int = 3) -> tuple[float, float, object]:
+    """(compile + first call s, best of `repeats` s, last output)."""
+    t0 = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return first, best, out
+
+
+def grad_study(args, B, C) -> list[dict]:
+    """Value + gradient throughput per (time block, grad chunk, grad mode), energy path alongside."""
+    ev = Evaluator()
+    _, best, _ = _timed(lambda: ev.evaluate(B, C))
+    rows = [
+        {
+            "variant": "energy (Evaluator.evaluate, defaults)",
+            "block": ev.time_block,
+            "chunk": ev.chunk_size,
+            "trajectories_per_s": args.batch / best,
+        }
+    ]
+    print(json.dumps(rows[-1]), flush=True)
+    ref = None
+    for block in (int(b) for b in args.blocks.split(",")):
+        for chunk in (int(c) for c in args.grad_chunks.split(",")):
+            for mode in args.grad_modes.split(","):
+                ev = Evaluator(time_block=block, grad_chunk_size=chunk, grad_mode=mode)
+                try:
+                    first, best, out = _timed(lambda ev=ev: ev.energy_and_grad(B, C))
+                except jax.errors.JaxRuntimeError as exc:  # out of memory: record it, go on
+                    rows.append(
+                        {
+                            "block": block,
+                            "grad_chunk": chunk,
+                            "grad_mode": mode,
+                            "error": f"{type(exc).__name__}: {str(exc)[:200]}",
+                        }
+                    )
+                    print(json.dumps(rows[-1]), flush=True)
+                    continue
+                ref = out if ref is None else ref
+                diff = [float(np.max(np.abs(a - r)) / np.max(np.abs(r))) for a, r in zip(out, ref)]
+                rows.append(
+                    {
+                        "variant": "value + gradient (Evaluator.energy_and_grad)",
+                        "block": ev.time_block,
+                        "looped": ev.time_block < ev.task.n_samples,
+                        "grad_chunk": chunk,
+                        "grad_mode": mode,
+                        "trajectories_per_s": args.batch / best,
+                        "ratio_to_energy": (args.batch / best) / rows[0]["trajectories_per_s"],
+                        "first_call_s": first,
+                        "max_rel_diff_vs_first_variant": dict(zip(("E", "dE/dB", "dE/dC"), diff)),
+                    }
+                )
+                print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--grad", action="store_true", help="time value + gradient variants")
+    parser.add_argument("--grad-chunks", default="4096,16384,65536")
+    parser.add_argument("--grad-modes", default="reverse,forward")
     parser.add_argument("--batch", type=int, default=100_000)
     parser.add_argument("--chunk", type=int, default=8192)
     parser.add_argument("--blocks", default="1,4,16,64,1201")
@@ -61,6 +134,18 @@ def main() -> None:
     rng = np.random.default_rng(0)
     B = rng.uniform(b_lo, b_hi, (args.batch, 7))
     C = rng.uniform(c_lo, c_hi, (args.batch, 7))
+    if args.grad:
+        record = {
+            **run_info(),
+            "batch": args.batch,
+            "dtype": "float32",
+            "backend": ev.backend,
+            "rows": grad_study(args, B, C),
+        }
+        if args.out:
+            with open(args.out, "w") as fh:
+                json.dump(record, fh, indent=1)
+        return
     ref = ev.evaluate(B, C)  # the default (vectorized) path, also warms it up
     t0 = time.perf_counter()
     ref = ev.evaluate(B, C)
