@@ -213,11 +213,16 @@ class SensitivityConfig:
 
 @dataclasses.dataclass(frozen=True)
 class StepsizeConfig:
-    """The finite-difference step-size study (float64) per preset; ``options``: multistart fields."""
+    """The finite-difference step-size study (float64) per preset; ``options``: multistart fields.
+
+    16 starts (the `baxter-jax stepsize` command's default is 32): the study's question is how the
+    step changes one solver's iterations and optimum, and 16 lanes answer it at half the CPU time
+    (the stage was 1 110 s of a 2 541 s 2-core CPU reproduction with 32).
+    """
 
     presets: tuple[str, ...] = PRESETS
     steps: tuple[float, ...] = STEPSIZE_STEPS
-    n_starts: int = 32
+    n_starts: int = 16
     max_iterations: int = 200
     seed: int = 0
     options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
