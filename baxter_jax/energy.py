@@ -97,13 +97,15 @@ def default_chunk_size(backend: str = "rnea", gradient: bool = False, looped: bo
     Measured on one H100 (float32, 1201 samples): MJX energy chunks of 1024 / 8192 peak at 2.3 / 18.7 GB
     for 3.7e4 / 4.2e4 trajectories/s and its reverse-mode gradient chunks of 8192 ran out of memory
     (63 GB asked, 1024 peak at 10.5 GB); rnea energy chunks of 4096 / 32768 peak at 1.0 / 7.5 GB; the
-    Lagrangian route asked for 164 GB at 4096. On the CPU small chunks cost nothing.
+    Lagrangian route asked for 164 GB at 4096. rnea value+gradient (vectorized reverse pass, 1e5
+    candidates, `benchmarks/time_loop.py --grad`): 4.1e5 / 3.5e5 trajectories/s at chunks of 8192 /
+    32768; 131072 ran out of memory (86 GB asked). On the CPU small chunks cost nothing.
     """
     if jax.default_backend() == "cpu":
         return 32
     if looped and not gradient:
         return 131072  # the time loop keeps chunk x time_block points live, not chunk x T
-    sizes = {"mjx": (4096, 1024), "rnea": (8192, 4096), "lagrange": (256, 64)}
+    sizes = {"mjx": (4096, 1024), "rnea": (8192, 8192), "lagrange": (256, 64)}
     return sizes[backend][1 if gradient else 0]
 
 
@@ -133,7 +135,9 @@ class Evaluator:
     devices: the devices that share every chunk's candidates (default: all of ``jax.devices()``;
     with several, each chunk is split over a "batch" mesh, see :mod:`baxter_jax.sharding`);
     time_block: samples per iteration of the time loop of `report` (:mod:`baxter_jax.timeloop`;
-    None: `default_time_block`; >= n_samples: one vectorized pass over all samples).
+    None: `default_time_block`; >= n_samples: one vectorized pass over all samples);
+    grad_time_block: the same for the differentiated report (`energy_and_grad`, the optimizers'
+    gradients; None: all samples, the vectorized pass, which is the faster one to differentiate).
     """
 
     def __init__(
@@ -150,6 +154,7 @@ class Evaluator:
         grad_mode: str = "reverse",
         devices: Sequence[jax.Device] | None = None,
         time_block: int | None = None,
+        grad_time_block: int | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -169,7 +174,8 @@ class Evaluator:
         if grad_mode not in GRAD_MODES:
             raise ValueError(f"unknown grad_mode {grad_mode!r}; expected one of {GRAD_MODES}")
         sizes = (("chunk_size", chunk_size), ("grad_chunk_size", grad_chunk_size))
-        for name, value in (*sizes, ("time_block", time_block)):
+        blocks = (("time_block", time_block), ("grad_time_block", grad_time_block))
+        for name, value in (*sizes, *blocks):
             if value is not None and (int(value) != value or value < 1):
                 raise ValueError(f"{name} must be a positive integer, got {value}")
         self.devices = tuple(jax.devices() if devices is None else devices)
@@ -188,7 +194,8 @@ class Evaluator:
         self.grad_mode = grad_mode
         n_t = self.task.n_samples
         self.time_block = min(int(time_block or default_time_block(backend, n_t)), n_t)
-        looped = self.time_block < self.task.n_samples
+        self.grad_time_block = min(int(grad_time_block or n_t), n_t)
+        looped = self.time_block < n_t
         self.chunk_size = int(chunk_size or default_chunk_size(backend, looped=looped))
         self.grad_chunk_size = int(grad_chunk_size or default_chunk_size(backend, gradient=True))
         self._jdtype = DTYPES[dtype]
@@ -200,13 +207,11 @@ class Evaluator:
         self._torque_limit = jnp.asarray(params.TORQUE_LIMIT_NM, self._jdtype)
         self._velocity_limit = jnp.asarray(params.VELOCITY_LIMIT_RAD_S, self._jdtype)
         self._jit_cache: dict[str, Callable] = {}
-        self._time_blocks = (
-            tuple(
-                jnp.asarray(a, self._jdtype)
-                for a in timeloop.blocks(self.task.times(), self.time_block)
-            )
-            if looped
+        self._time_blocks, self._grad_time_blocks = (
+            tuple(jnp.asarray(a, self._jdtype) for a in timeloop.blocks(self.task.times(), k))
+            if k < n_t
             else None
+            for k in (self.time_block, self.grad_time_block)
         )
 
     def __repr__(self) -> str:
@@ -226,6 +231,7 @@ class Evaluator:
             "energy_measure": self.energy_measure,
             "device_count": len(self.devices),
             "time_block": self.time_block,
+            "grad_time_block": self.grad_time_block,
         }
 
     # ---- pure JAX functions ------------------------------------------------------------------
@@ -246,9 +252,14 @@ class Evaluator:
         with jax.default_matmul_precision(self.precision):
             return self._torque(*self.joint_states(B, C))
 
-    def report(self, B: Array, C: Array) -> EnergyReport:
-        """Energy, per-joint energy, peaks, arrival errors and constraint flags (pure, any shape)."""
+    def report(self, B: Array, C: Array, *, gradient: bool = False) -> EnergyReport:
+        """Energy, per-joint energy, peaks, arrival errors and constraint flags (pure, any shape).
+
+        ``gradient=True``: the time blocking chosen for differentiation (``grad_time_block``);
+        the numbers are the same either way (to rounding).
+        """
         B, C = self._cast(B, C)
+        time_blocks = self._grad_time_blocks if gradient else self._time_blocks
         measure = jnp.abs if self.energy_measure == "abs" else lambda p: jnp.maximum(p, 0.0)
 
         def point(t: Array) -> tuple[Array, Array, Array]:
@@ -257,7 +268,7 @@ class Evaluator:
             return measure(tau * qd), tau, qd
 
         with jax.default_matmul_precision(self.precision):
-            if self._time_blocks is None:
+            if time_blocks is None:
                 power, tau, qd = point(self._t)
                 per_joint = trapezoid(power, self._dt)
                 peak_tau = jnp.max(jnp.abs(tau), axis=-2)
@@ -265,7 +276,7 @@ class Evaluator:
             else:
                 batch = jnp.broadcast_shapes(B.shape, C.shape)[:-1]
                 per_joint, peak_tau, peak_qd = timeloop.reduce_over_time(
-                    point, *self._time_blocks, batch, self._jdtype
+                    point, *time_blocks, batch, self._jdtype
                 )
         arrival = trajectory.arrival_error_deg(B, C, self.task.t_final_s, self._start, self._end)
         return EnergyReport(
@@ -279,9 +290,9 @@ class Evaluator:
             arrival_ok=jnp.all(arrival <= params.ARRIVAL_TOLERANCE_DEG, axis=-1),
         )
 
-    def energy(self, B: Array, C: Array) -> Array:
-        """Total energy (J), (...)."""
-        return self.report(B, C).energy_J
+    def energy(self, B: Array, C: Array, *, gradient: bool = False) -> Array:
+        """Total energy (J), (...); ``gradient``: as in :meth:`report`."""
+        return self.report(B, C, gradient=gradient).energy_J
 
     # ---- host-side batch entry points --------------------------------------------------------
 
@@ -299,9 +310,13 @@ class Evaluator:
         """
         B, C, batch_shape = self._validated(B, C)
         if self.grad_mode == "reverse":
-            single = jax.value_and_grad(lambda b, c: self.energy(b, c), argnums=(0, 1))
+            single = jax.value_and_grad(
+                lambda b, c: self.energy(b, c, gradient=True), argnums=(0, 1)
+            )
         else:
-            jac = jax.jacfwd(lambda b, c: (self.energy(b, c),) * 2, argnums=(0, 1), has_aux=True)
+            jac = jax.jacfwd(
+                lambda b, c: (self.energy(b, c, gradient=True),) * 2, argnums=(0, 1), has_aux=True
+            )
 
             def single(b, c):
                 grads, value = jac(b, c)

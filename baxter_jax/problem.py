@@ -120,9 +120,13 @@ def penalty(report: EnergyReport, weight_J: float = PENALTY_WEIGHT_J) -> Array:
     return weight_J * sum(v + v * v for v in constraint_violations(report).values())
 
 
-def objective(evaluator: Evaluator, formulation: Formulation, x: Array) -> Array:
-    """Objective (J) at points x (..., 14): the energy, plus the penalty under 'strict' (pure)."""
-    report = evaluator.report(*split(x))
+def objective(
+    evaluator: Evaluator, formulation: Formulation, x: Array, *, gradient: bool = False
+) -> Array:
+    """Objective (J) at points x (..., 14): the energy, plus the penalty under 'strict' (pure).
+
+    ``gradient``: evaluate it the way that is faster to differentiate (`Evaluator.report`)."""
+    report = evaluator.report(*split(x), gradient=gradient)
     if formulation.penalized:
         return report.energy_J + penalty(report, formulation.penalty_weight_J)
     return report.energy_J
@@ -196,8 +200,11 @@ def make_problem(
     size = int(chunk_size or evaluator.chunk_size)
     grad_size = int(grad_chunk_size or evaluator.grad_chunk_size)
 
-    def single(x: Array) -> Array:
-        return objective(evaluator, formulation, x)
+    def single(x: Array, gradient: bool = False) -> Array:
+        return objective(evaluator, formulation, x, gradient=gradient)
+
+    def differentiated(x: Array) -> Array:
+        return single(x, gradient=True)
 
     def fun(x: Array) -> Array:
         return _chunked(lambda xs: (jax.vmap(single)(xs),), x, size, evaluator.mesh)[0]
@@ -205,11 +212,11 @@ def make_problem(
     if evaluator.grad_mode == "forward":  # jacfwd over the 14 variables: no stored residuals
 
         def single_value_and_grad(x: Array) -> tuple[Array, Array]:
-            grad, value = jax.jacfwd(lambda y: (single(y),) * 2, has_aux=True)(x)
+            grad, value = jax.jacfwd(lambda y: (differentiated(y),) * 2, has_aux=True)(x)
             return value, grad
 
     else:
-        single_value_and_grad = jax.value_and_grad(single)
+        single_value_and_grad = jax.value_and_grad(differentiated)
 
     def value_and_grad(x: Array) -> tuple[Array, Array]:
         return _chunked(jax.vmap(single_value_and_grad), x, grad_size, evaluator.mesh)

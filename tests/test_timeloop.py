@@ -58,3 +58,26 @@ def test_looped_report_any_batch_shape_jit_vmap_and_grad(rng):
 def test_bad_time_block_is_rejected():
     with pytest.raises(ValueError, match="time_block must be a positive integer"):
         Evaluator(time_block=0)
+
+
+def test_grad_time_block_gives_the_same_gradients(rng):
+    """energy_and_grad and the problem's value_and_grad differentiate the report blocked by
+    grad_time_block; looped or vectorized, they agree with the vectorized pass at 1e-12."""
+    from baxter_jax import make_problem
+
+    task = Task(n_samples=201)
+    ref = Evaluator(task, dtype="float64")
+    looped = Evaluator(task, dtype="float64", time_block=301, grad_time_block=16)
+    assert (looped.time_block, looped.grad_time_block) == (201, 16)
+    assert ref.grad_time_block == 201  # default: the vectorized pass
+    B, C = random_coefficients(rng, 5, "paper")
+    for a, b in zip(looped.energy_and_grad(B, C), ref.energy_and_grad(B, C)):
+        assert rel_err(a, b) < 1e-12
+    x = np.concatenate([B, C], axis=1)
+    for preset in ("paper", "strict"):
+        got = make_problem(preset, looped).value_and_grad(x)
+        want = make_problem(preset, ref).value_and_grad(x)
+        for a, b in zip(got, want):
+            assert rel_err(a, b) < 1e-12, preset
+    with pytest.raises(ValueError, match="grad_time_block must be a positive integer"):
+        Evaluator(grad_time_block=0)
