@@ -1,6 +1,9 @@
 """Throughput vs batch size of the records in benchmarks/results/ (PNG).
 
-python benchmarks/plot.py [results-dir] [--out benchmarks/throughput.png]
+python benchmarks/plot.py [results-dir | record.json ...] [--out benchmarks/throughput.png]
+
+With record files, only those are drawn (e.g. one run per device with the current defaults); with
+a folder, every `throughput-*.json` in it (the best rate per batch over its records).
 """
 
 import argparse
@@ -16,12 +19,14 @@ import matplotlib.pyplot as plt
 def main() -> None:
     here = pathlib.Path(__file__).parent
     parser = argparse.ArgumentParser()
-    parser.add_argument("folder", nargs="?", default=here / "results")
+    parser.add_argument("paths", nargs="*", default=[here / "results"])
     parser.add_argument("--out", default=here / "throughput.png")
     args = parser.parse_args()
     series: dict[tuple, list[tuple[int, float]]] = {}
     baselines: dict[str, float] = {}
-    for path in sorted(pathlib.Path(args.folder).glob("throughput-*.json")):
+    paths = [pathlib.Path(p) for p in args.paths]
+    files = [f for p in paths for f in (sorted(p.glob("throughput-*.json")) if p.is_dir() else [p])]
+    for path in files:
         record = json.loads(path.read_text())
         device = record["device"]["device_kind"]
         for row in record["rows"]:
@@ -33,7 +38,7 @@ def main() -> None:
             )
             key = (device, row["backend"], kind, row["dtype"])
             series.setdefault(key, []).append((row["batch"], row["trajectories_per_s"]))
-    fig, ax = plt.subplots(figsize=(9, 6))
+    fig, ax = plt.subplots(figsize=(12, 6))
     colors = plt.cm.tab20.colors
     for i, ((device, backend, kind, dtype), points) in enumerate(sorted(series.items())):
         best: dict[int, float] = {}
@@ -64,7 +69,7 @@ def main() -> None:
     ax.set_ylabel("trajectories / s (1201 samples each)")
     ax.set_title("Batched energy evaluation throughput")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(args.out, dpi=120)
     print(args.out)
