@@ -78,7 +78,10 @@ METHODS = {"ga": ga, "cmaes": cmaes, "multistart": multistart}
 # Runner defaults on top of each module's Config defaults (the GA's are the study's settings).
 # CMA-ES and the multistart solve a problem's relaxation first (strict: the energy without its
 # penalty, whose feasible optimum has a narrow basin); the multistart's Wolfe line search lets
-# BFGS cross the penalty's kinks.
+# BFGS cross the penalty's kinks. CMA-ES projects onto the box (bounds='clip'): the optima sit
+# on many bounds at once (paper: 12 of 14), whose basins the smooth box transformation makes
+# small; measured on the 2-core CPU, seeds 0-2, paper: 27.3737 J in all three with 'clip' against
+# 27.97 / 27.90 / 27.37 J with 'transform' (the GA: 27.372 J); paper-t5 28.2169 J in all three.
 DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
     "ga": {},
     "cmaes": {
@@ -87,6 +90,7 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
         "tolfun": 1e-6,
         "tolx": 1e-6,
         "relaxed_fraction": 0.4,
+        "bounds": "clip",
     },
     "multistart": {
         "n_starts": 32,

@@ -38,6 +38,13 @@ optimum beside an infeasible low-energy region (the strict preset's arrival-limi
 to the slow box corner) has a basin that CMA-ES from the box centre almost never enters; the
 relaxation's optimum lies in it. ``best_f`` is a value of the problem itself, +inf before the
 restart.
+
+Restarts (``restarts > 0``): when one of the criteria ``tolfun``/``tolx``/``conditioncov`` fires on
+the problem itself before ``max_generations``, the run restarts with a fresh distribution
+(``sigma0``, paths and covariance reset) at a mean drawn uniformly in the box, keeping its best
+point, at most ``restarts`` times; the generation limit counts all of them. This is the restart
+strategy of Auger & Hansen (CEC 2005) without the population doubling (lambda is a static shape
+here): a converged run spends the rest of its budget on other basins instead of stopping.
 """
 
 from __future__ import annotations
@@ -85,6 +92,8 @@ DYNAMIC = (
     "sigma0",
     "relaxed_fraction",
     "restart_sigma0",
+    "restarts",
+    "clip_penalty",
 )
 REASONS = {
     RUNNING: "running",
@@ -115,6 +124,14 @@ class Config:
             ``max_generations`` is spent on the relaxation (it ends earlier when one of the
             stopping criteria above fires on it); 0 skips the relaxation.
         restart_sigma0: ``sigma0`` of the restart on the problem from the relaxation's best point.
+        bounds: 'transform' (the smooth box transformation above) or 'clip': evaluate the
+            projection of each sample onto the box and rank samples by the value plus
+            ``clip_penalty * sum(((x - clip(x)) / width)**2)`` (Hansen's boundary handling by
+            projection with a quadratic penalty on the distance; the penalty keeps the
+            distribution from drifting outside, where the value is flat).
+        clip_penalty: weight of that distance penalty, in objective units.
+        restarts: at most this many restarts from a uniform random mean after a convergence
+            criterion fired on the problem itself (0: stop there).
     """
 
     population_size: int | None = None
@@ -128,6 +145,9 @@ class Config:
     condition_limit: float = 1e14
     relaxed_fraction: float = 0.0
     restart_sigma0: float = 0.1
+    restarts: int = 0
+    bounds: str = "transform"
+    clip_penalty: float = 1.0
 
     def __post_init__(self) -> None:
         if self.population_size is not None:
@@ -146,6 +166,10 @@ class Config:
         check_range("condition_limit", self.condition_limit, 1.0, None, low_open=True)
         check_range("relaxed_fraction", self.relaxed_fraction, 0.0, 1.0, high_open=True)
         check_range("restart_sigma0", self.restart_sigma0, 0.0, None, low_open=True)
+        check_range("restarts", self.restarts, 0, None, integer=True)
+        if self.bounds not in ("transform", "clip"):
+            raise ValueError(f"bounds must be 'transform' or 'clip', got {self.bounds!r}")
+        check_range("clip_penalty", self.clip_penalty, 0.0, None)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Config:
@@ -215,6 +239,16 @@ def box_transform(x: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array
     return jnp.clip(y, lower, upper)
 
 
+def _to_box(x: jax.Array, lower: jax.Array, upper: jax.Array, bounds: str) -> jax.Array:
+    """Genotype -> evaluated point in the box: ``box_transform`` or projection (``'clip'``)."""
+    return box_transform(x, lower, upper) if bounds == "transform" else jnp.clip(x, lower, upper)
+
+
+def _from_box(y: jax.Array, lower: jax.Array, upper: jax.Array, bounds: str) -> jax.Array:
+    """A genotype of box points y: the transform's pre-image, or y itself under ``'clip'``."""
+    return box_transform_inverse(y, lower, upper) if bounds == "transform" else y
+
+
 def box_transform_inverse(y: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
     """A pre-image in [lower - a_l, upper + a_u] of box points y (..., d) under ``box_transform``."""
     al, au = _margins(lower, upper)
@@ -245,6 +279,7 @@ class State:
         values: (lambda,) objective values of the last generation (+inf before the first).
         best_history: (window,) best value of each of the last generations (NaN before).
         stop_code: () int32, 0 while running (see ``REASONS``).
+        n_restarts: () int32 restarts after convergence so far (``Config.restarts``).
     """
 
     key: jax.Array
@@ -264,6 +299,7 @@ class State:
     values: jax.Array
     best_history: jax.Array
     stop_code: jax.Array
+    n_restarts: jax.Array
 
 
 def _relaxes(problem: BoxProblem, config: Config) -> bool:
@@ -285,8 +321,8 @@ def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> S
             raise ValueError(
                 f"x0 must be {problem.dim} values inside [lower, upper], got {list(config.x0)}"
             )
-        mean = box_transform_inverse(problem.to_scaled(jnp.asarray(x0, dt)), lower, upper)
-    start = box_transform(mean, lower, upper)
+        mean = _from_box(problem.to_scaled(jnp.asarray(x0, dt)), lower, upper, config.bounds)
+    start = _to_box(mean, lower, upper, config.bounds)
     return State(
         key=as_raw_key(key),
         generation=jnp.int32(0),
@@ -298,6 +334,7 @@ def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> S
         relaxed_f=jnp.asarray(jnp.inf, dt),
         values=jnp.full((c.lam,), jnp.inf, dt),
         stop_code=jnp.int32(RUNNING),
+        n_restarts=jnp.int32(0),
         **_distribution(mean, jnp.asarray(config.sigma0, dt), lower, upper, c.window),
     )
 
@@ -328,16 +365,20 @@ def _generation(
     lower, upper = problem.scaled_bounds()
     dt = lower.dtype
     weights = jnp.asarray(c.weights, dt)
-    key, k_z = jax.random.split(state.key)
+    key, k_z, k_restart = jax.random.split(state.key, 3)
     eigval, basis = jnp.linalg.eigh(state.cov)
     eigval = jnp.maximum(eigval, 0.0)
     scales = jnp.sqrt(eigval)
     z = jax.random.normal(k_z, (c.lam, problem.dim), dt)
     y = (z * scales) @ basis.T
     x = state.mean + state.sigma * y
-    x_eval = box_transform(x, lower, upper)
+    x_eval = _to_box(x, lower, upper, config.bounds)
     f = (problem.relaxation if relaxed else problem).eval_scaled(x_eval)
-    order = jnp.argsort(f, stable=True)
+    f_sel = f  # what selection ranks: the value, plus the distance penalty under 'clip'
+    if config.bounds == "clip":
+        outside = jnp.sum(((x - x_eval) / (upper - lower)) ** 2, axis=-1)
+        f_sel = f + hyper["clip_penalty"].astype(dt) * outside
+    order = jnp.argsort(f_sel, stable=True)
     y_sel = y[order[: c.mu]]
     y_w = weights @ y_sel
     mean = state.mean + state.sigma * y_w
@@ -363,20 +404,23 @@ def _generation(
     cov = 0.5 * (cov + cov.T)
     sigma = state.sigma * jnp.exp(c.c_sigma / c.d_sigma * (norm_ps / c.chi_n - 1))
 
-    gen_best = f[order[0]]
+    i_best = jnp.argmin(f)  # the best evaluated point (in the box) of this generation
+    gen_best = f[i_best]
     if relaxed:
         better = gen_best < state.relaxed_f
-        relaxed_x = jnp.where(better, x_eval[order[0]], state.relaxed_x)
+        relaxed_x = jnp.where(better, x_eval[i_best], state.relaxed_x)
         relaxed_f = jnp.where(better, gen_best, state.relaxed_f)
         best_x, best_f = state.best_x, state.best_f
     else:
         better = gen_best < state.best_f
-        best_x = jnp.where(better, x_eval[order[0]], state.best_x)
+        best_x = jnp.where(better, x_eval[i_best], state.best_x)
         best_f = jnp.where(better, gen_best, state.best_f)
         relaxed_x, relaxed_f = state.relaxed_x, state.relaxed_f
-    history = jnp.roll(state.best_history, -1).at[-1].set(gen_best)
+    history = jnp.roll(state.best_history, -1).at[-1].set(f_sel[order[0]])
 
-    span = jnp.maximum(jnp.max(history), jnp.max(f)) - jnp.minimum(jnp.min(history), jnp.min(f))
+    span = jnp.maximum(jnp.max(history), jnp.max(f_sel)) - jnp.minimum(
+        jnp.min(history), jnp.min(f_sel)
+    )
     tolfun = (phase_generation >= c.window) & (span < hyper["tolfun"])
     tolx = jnp.all(sigma * jnp.sqrt(jnp.diag(cov)) < hyper["tolx"]) & jnp.all(
         sigma * jnp.abs(p_c) < hyper["tolx"]
@@ -407,9 +451,25 @@ def _generation(
         values=f,
         best_history=history,
         stop_code=stop,
+        n_restarts=state.n_restarts,
     )
     if not relaxed:
-        return new
+        converged = (stop == TOLFUN) | (stop == TOLX) | (stop == CONDITION)
+        again = converged & (state.n_restarts < hyper["restarts"])
+        mean0 = jax.random.uniform(k_restart, (problem.dim,), dt, lower, upper)
+        fresh = new.replace(
+            values=jnp.full_like(f, jnp.inf),
+            stop_code=jnp.int32(RUNNING),
+            n_restarts=state.n_restarts + 1,
+            **_distribution(
+                _from_box(mean0, lower, upper, config.bounds),
+                hyper["sigma0"].astype(dt),
+                lower,
+                upper,
+                c.window,
+            ),
+        )
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(again, a, b), fresh, new)
     # The relaxation ends on its own criterion or its share of the generations; the problem
     # itself then restarts from the relaxation's best point.
     limit = jnp.floor(hyper["relaxed_fraction"] * hyper["max_generations"]).astype(jnp.int32)
@@ -420,7 +480,7 @@ def _generation(
         values=jnp.full_like(f, jnp.inf),
         stop_code=jnp.int32(RUNNING),
         **_distribution(
-            box_transform_inverse(relaxed_x, lower, upper),
+            _from_box(relaxed_x, lower, upper, config.bounds),
             hyper["restart_sigma0"].astype(dt),
             lower,
             upper,
@@ -475,6 +535,8 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> R
     code = int(state.stop_code)
     relaxed = int(state.phase) == 0
     reason = REASONS[code] + (" (on the relaxation)" if relaxed else "")
+    if int(state.n_restarts):
+        reason += f" after {int(state.n_restarts)} restarts"
     return Result(
         x=np.asarray(problem.to_original(state.relaxed_x if relaxed else state.best_x)),
         fun=float(state.best_f),

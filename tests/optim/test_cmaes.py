@@ -155,3 +155,44 @@ def test_relaxation_stage_and_restart() -> None:
     b = run(cmaes, jax.random.PRNGKey(1), cut_sphere(), plain, max_steps=5).state
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(x, y)
+
+
+def test_clip_bounds_with_distance_penalty() -> None:
+    """bounds='clip': every evaluated point is the projection onto the box; the optimum with
+    active bounds (sphere centred outside) and the interior one are found."""
+    cfg = cmaes.Config(bounds="clip")
+    r = run(cmaes, jax.random.PRNGKey(1), sphere_out(), cfg, max_steps=1500).result
+    assert np.all((r.x >= LOWER) & (r.x <= UPPER))
+    rel = np.abs(r.x - SOLUTION_OUT) / WIDTH
+    assert np.max(rel[ACTIVE_LOW]) == 0.0 and np.max(rel[ACTIVE_HIGH]) == 0.0  # on the bound
+    assert np.max(rel) < 1e-6
+    r = run(cmaes, jax.random.PRNGKey(0), sphere_in(), cfg, max_steps=1500).result
+    assert np.max(np.abs(r.x - CENTER_IN) / WIDTH) < 1e-6
+    with pytest.raises(ValueError, match="bounds must be 'transform' or 'clip', got 'mirror'"):
+        cmaes.Config(bounds="mirror")
+    with pytest.raises(ValueError, match=r"clip_penalty must be a number in \[0.0, inf\)"):
+        cmaes.Config(clip_penalty=-1.0)
+
+
+def test_restarts_after_convergence_keep_the_best() -> None:
+    """restarts=2: a run that converges restarts from a uniform random mean twice, then stops;
+    the best point is never lost; restarts=0 stops at the first convergence."""
+    problem = sphere_in()
+    once = run(cmaes, jax.random.PRNGKey(0), problem, cmaes.Config(tolfun=1e-8), max_steps=3000)
+    cfg = cmaes.Config(tolfun=1e-8, restarts=2, max_generations=3000)
+    bound = cmaes.make(problem, cfg)
+    state = bound.init(jax.random.PRNGKey(0))
+    best, means = np.inf, []
+    while not bool(state.stop_code):
+        restarts = int(state.n_restarts)
+        state = bound.step(state)
+        assert float(state.best_f) <= best  # monotone best
+        best = float(state.best_f)
+        if int(state.n_restarts) > restarts:
+            means.append(np.asarray(state.mean))
+    assert int(state.n_restarts) == 2 and len(means) == 2
+    assert not np.allclose(means[0], means[1])  # fresh random means
+    r = bound.result(state)
+    assert r.reason.endswith("after 2 restarts") and r.reason.startswith(("tolfun", "tolx"))
+    assert r.n_steps > once.result.n_steps and r.fun <= once.result.fun * (1 + 1e-6) + 1e-12
+    assert np.max(np.abs(r.x - CENTER_IN) / WIDTH) < 1e-6
