@@ -408,7 +408,9 @@ def plot_convergence(
     histories: {label: path of a history.csv written by ``baxter_jax.optimize.optimize``}; one
     line per run. Evaluations count a gradient as one (the runner's budget). reference_lines:
     {label: energy in J} drawn as horizontal lines (e.g. nominal, the study's GA optimum).
-    Under the strict preset the objective is the penalized energy. Returns the written path.
+    Under the strict preset the objective is the penalized energy. With reference lines the
+    y range ends a little above the highest of them, so that a penalized start (hundreds of J)
+    does not flatten the curves; values above it leave the top of the plot. Returns the path.
     """
     if not isinstance(histories, Mapping) or not histories:
         raise ValueError(
@@ -438,6 +440,15 @@ def plot_convergence(
             )
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
+    finals = [
+        float(np.nanmin(np.where(np.isfinite(h["best_energy_J"]), h["best_energy_J"], np.nan)))
+        for h in runs.values()
+        if np.any(np.isfinite(h["best_energy_J"]))
+    ]
+    if refs and finals:
+        lo, hi = min(min(finals), *refs.values()), max(refs.values())
+        pad = 0.08 * (hi - lo) if hi > lo else 0.01 * abs(hi) + 1e-9
+        ax_n.set_ylim(lo - pad, hi + 2 * pad)
     ax_n.set_ylabel("best objective (J)")
     ax_n.ticklabel_format(axis="y", useOffset=False)
     handles, names = ax_n.get_legend_handles_labels()
