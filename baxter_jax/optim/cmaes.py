@@ -357,6 +357,25 @@ def _distribution(
     }
 
 
+def _restarted(
+    state: State, centre: jax.Array, sigma0: jax.Array, lower, upper, config: Config, **fields
+) -> State:
+    """``state`` with a fresh distribution at box point ``centre`` (and ``fields`` replaced)."""
+    window = constants(centre.shape[-1], config).window
+    return state.replace(
+        values=jnp.full_like(state.values, jnp.inf),
+        stop_code=jnp.int32(RUNNING),
+        **fields,
+        **_distribution(
+            _from_box(centre, lower, upper, config.bounds),
+            sigma0.astype(lower.dtype),
+            lower,
+            upper,
+            window,
+        ),
+    )
+
+
 def _generation(
     state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config, relaxed: bool
 ) -> State:
@@ -457,17 +476,8 @@ def _generation(
         converged = (stop == TOLFUN) | (stop == TOLX) | (stop == CONDITION)
         again = converged & (state.n_restarts < hyper["restarts"])
         mean0 = jax.random.uniform(k_restart, (problem.dim,), dt, lower, upper)
-        fresh = new.replace(
-            values=jnp.full_like(f, jnp.inf),
-            stop_code=jnp.int32(RUNNING),
-            n_restarts=state.n_restarts + 1,
-            **_distribution(
-                _from_box(mean0, lower, upper, config.bounds),
-                hyper["sigma0"].astype(dt),
-                lower,
-                upper,
-                c.window,
-            ),
+        fresh = _restarted(
+            new, mean0, hyper["sigma0"], lower, upper, config, n_restarts=state.n_restarts + 1
         )
         return jax.tree_util.tree_map(lambda a, b: jnp.where(again, a, b), fresh, new)
     # The relaxation ends on its own criterion or its share of the generations; the problem
@@ -475,17 +485,8 @@ def _generation(
     limit = jnp.floor(hyper["relaxed_fraction"] * hyper["max_generations"]).astype(jnp.int32)
     switch = (stop != RUNNING) & (stop != MAX_GENERATIONS) | (generation >= limit)
     switch = switch & (generation < hyper["max_generations"])
-    restart = new.replace(
-        phase=jnp.int32(1),
-        values=jnp.full_like(f, jnp.inf),
-        stop_code=jnp.int32(RUNNING),
-        **_distribution(
-            _from_box(relaxed_x, lower, upper, config.bounds),
-            hyper["restart_sigma0"].astype(dt),
-            lower,
-            upper,
-            c.window,
-        ),
+    restart = _restarted(
+        new, relaxed_x, hyper["restart_sigma0"], lower, upper, config, phase=jnp.int32(1)
     )
     return jax.tree_util.tree_map(lambda a, b: jnp.where(switch, a, b), restart, new)
 
