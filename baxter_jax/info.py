@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import datetime
+import functools
+import pathlib
 import platform
+import subprocess
 import sys
 from importlib import metadata
 
@@ -33,11 +36,32 @@ def device() -> dict[str, object]:
     }
 
 
+@functools.cache
+def source_revision() -> str:
+    """The git commit of the baxter_jax source in use (``+dirty`` with uncommitted changes to
+    tracked files), or 'unknown' outside a git checkout (an installed wheel, a copied tree)."""
+    here = pathlib.Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        out = subprocess.run(
+            ["git", *args], cwd=here, capture_output=True, text=True, timeout=10, check=True
+        )
+        return out.stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + ("+dirty" if dirty else "")
+
+
 def run_info() -> dict[str, object]:
-    """Versions, device, UTC date and the command line."""
+    """Versions, source revision, device, UTC date and the command line."""
     return {
         "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "command": " ".join(sys.argv),
+        "source_revision": source_revision(),
         "versions": versions(),
         "device": device(),
     }

@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import subprocess
 import tomllib
 from pathlib import Path
 
@@ -14,7 +15,8 @@ from baxter_jax import Evaluator, Task, box_bounds, params, reproduce
 from baxter_jax import experiment as ex
 from baxter_jax.cli import main
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+REPO = Path(__file__).resolve().parents[1]
+EXPERIMENTS = REPO / "experiments"
 # The whole pipeline on tiny budgets (CI): one preset per stage, few evaluations.
 TINY = {
     "name": "tiny",
@@ -133,7 +135,12 @@ def test_every_stage_ran_and_the_folder_is_complete(tiny_run, tiny):
     assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(results))
     assert ex.load(out / "config.toml") == tiny
     prov = results["provenance"]
-    assert {"versions", "device", "date_utc", "command"} <= set(prov)
+    assert {"versions", "device", "date_utc", "command", "source_revision"} <= set(prov)
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=False
+    )
+    if head.returncode == 0:  # a git checkout (CI's clean clone): the commit in use, + "dirty"
+        assert prov["source_revision"].split("+")[0] == head.stdout.strip()
     for name in ("optimize/strict/ga/seed0", "sensitivity/paper/sobol", "stepsize/paper"):
         assert (out / name / "config.json").is_file() or (out / name / "results.json").is_file()
     for rel in results["plots"].values():
