@@ -293,6 +293,15 @@ class BoxProblem:
         """Map scaled points (..., d) to original variables."""
         return z / jnp.asarray(self.scale, jnp.result_type(z))
 
+    def box_points(self, z: jax.Array) -> np.ndarray:
+        """Scaled points (..., d) as original variables in float64 numpy, clipped onto the box.
+
+        A float32 point on a bound can be an ulp outside the float64 box after unscaling; the
+        optimizers' results go through this so that every reported point is inside.
+        """
+        x = np.asarray(z, np.float64) / self.scale
+        return np.clip(x, self.lower, self.upper)
+
     def to_scaled(self, x: jax.Array) -> jax.Array:
         """Map original points (..., d) to scaled variables."""
         return x * jnp.asarray(self.scale, jnp.result_type(x))

@@ -539,7 +539,7 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> R
     if int(state.n_restarts):
         reason += f" after {int(state.n_restarts)} restarts"
     return Result(
-        x=np.asarray(problem.to_original(state.relaxed_x if relaxed else state.best_x)),
+        x=problem.box_points(state.relaxed_x if relaxed else state.best_x),
         fun=float(state.best_f),
         n_fev=int(state.n_fev),
         n_gev=0,

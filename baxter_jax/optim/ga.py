@@ -43,7 +43,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .base import (
     Bound,
@@ -376,7 +375,7 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> R
     """Best individual ever (original variables) and the stopping status."""
     code = int(state.stop_code)
     return Result(
-        x=np.asarray(problem.to_original(state.best_x)),
+        x=problem.box_points(state.best_x),
         fun=float(state.best_f),
         n_fev=int(state.n_fev),
         n_gev=0,

@@ -744,7 +744,7 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> M
     best = int(np.argmin(f))
     if relaxed:
         f = np.full_like(f, np.inf)
-    x = np.asarray(problem.to_original(state.x))
+    x = problem.box_points(state.x)
     lower, upper = (np.asarray(b) for b in problem.scaled_bounds())
     minima = tuple(
         LocalMinimum(

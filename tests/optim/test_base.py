@@ -258,3 +258,16 @@ def test_step_inside_user_jit() -> None:
     state = ga.init(jax.random.PRNGKey(0), problem, cfg)
     inside = jax.jit(lambda s: ga.step(s, problem, cfg))(state)
     assert _leaves_equal(inside, ga.step(state, problem, cfg))
+
+
+def test_box_points_are_inside_the_float64_box() -> None:
+    """A float32 point on a bound unscales to an ulp outside the float64 box; results clip it."""
+    problem = sphere_in()
+    lower32 = jnp.asarray(problem.lower * problem.scale, jnp.float32)
+    upper32 = jnp.asarray(problem.upper * problem.scale, jnp.float32)
+    raw = np.asarray(lower32, np.float64) / problem.scale
+    assert np.any(raw != problem.lower)  # the rounding this guards against
+    for z in (lower32, upper32):
+        x = problem.box_points(z[None])
+        assert x.dtype == np.float64 and np.all((x >= problem.lower) & (x <= problem.upper))
+    np.testing.assert_allclose(problem.box_points(lower32), problem.lower, rtol=1e-7, atol=0)
