@@ -106,6 +106,21 @@ def split_config(
     return static, hyper
 
 
+def by_phase(
+    fn: Callable[..., Any], state: Any, hyper: Any, problem: BoxProblem, config: Any
+) -> Any:
+    """``fn(state, hyper, problem, config, relaxed=...)`` of a two-stage run: on the problem's
+    relaxation while ``state.phase == 0``, on the problem itself after (traced ``lax.cond``)."""
+    if problem.relaxation is None:
+        return fn(state, hyper, problem, config, relaxed=False)
+    return jax.lax.cond(
+        state.phase == 0,
+        lambda s: fn(s, hyper, problem, config, relaxed=True),
+        lambda s: fn(s, hyper, problem, config, relaxed=False),
+        state,
+    )
+
+
 def problem_jit(
     fun: Callable[..., Any] | None = None, *, static_argnames: Sequence[str] = ("problem", "config")
 ) -> Any:

@@ -62,6 +62,7 @@ from .base import (
     BoxProblem,
     Result,
     as_raw_key,
+    by_phase,
     check_range,
     finite_mean,
     from_dict,
@@ -494,14 +495,7 @@ def _generation(
 @problem_jit
 def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
     def advance(s: State) -> State:
-        if problem.relaxation is None:
-            return _generation(s, hyper, problem, config, relaxed=False)
-        return jax.lax.cond(
-            s.phase == 0,
-            lambda s: _generation(s, hyper, problem, config, relaxed=True),
-            lambda s: _generation(s, hyper, problem, config, relaxed=False),
-            s,
-        )
+        return by_phase(_generation, s, hyper, problem, config)
 
     return jax.lax.cond(state.stop_code != RUNNING, lambda s: s, advance, state)
 

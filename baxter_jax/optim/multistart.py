@@ -75,6 +75,7 @@ from .base import (
     BoxProblem,
     Result,
     as_raw_key,
+    by_phase,
     check_choice,
     check_range,
     evaluate_scaled,
@@ -679,14 +680,7 @@ def _block(
 @problem_jit
 def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
     def advance(s: State) -> State:
-        if problem.relaxation is None:
-            return _block(s, hyper, problem, config, relaxed=False)
-        return jax.lax.cond(
-            s.phase == 0,
-            lambda s: _block(s, hyper, problem, config, relaxed=True),
-            lambda s: _block(s, hyper, problem, config, relaxed=False),
-            s,
-        )
+        return by_phase(_block, s, hyper, problem, config)
 
     return jax.lax.cond(state.stop_code != 0, lambda s: s, advance, state)
 

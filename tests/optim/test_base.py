@@ -120,21 +120,18 @@ def test_save_load_roundtrip(tmp_path: Path) -> None:
         load_state(tmp_path / "s.npz", other)
 
 
-@pytest.mark.parametrize("name", list(CASES))
-def test_resume_is_bit_identical(name: str, tmp_path: Path) -> None:
-    mod, factory, cfg, total, cut = CASES[name]
-    problem, key = factory(), jax.random.PRNGKey(7)
-    full = run(mod, key, problem, cfg, max_steps=total)
+class Interrupt(Exception):
+    pass
 
-    class Interrupt(Exception):
-        pass
+
+def _killed_run(mod, key, problem, cfg, total: int, cut: int, ckpt: Path) -> Path:
+    """A run that checkpoints every 2 steps into ``ckpt`` and is killed at step ``cut``."""
 
     def crash(step: int, state, record) -> None:
         if step == cut:
             raise Interrupt
 
-    ckpt = tmp_path / name
-    with pytest.raises(Interrupt):  # checkpoints every 2 steps, killed at `cut`
+    with pytest.raises(Interrupt):
         run(
             mod,
             key,
@@ -145,6 +142,16 @@ def test_resume_is_bit_identical(name: str, tmp_path: Path) -> None:
             checkpoint_dir=ckpt,
             checkpoint_every=2,
         )
+    return ckpt
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_resume_is_bit_identical(name: str, tmp_path: Path) -> None:
+    mod, factory, cfg, total, cut = CASES[name]
+    problem, key = factory(), jax.random.PRNGKey(7)
+    full = run(mod, key, problem, cfg, max_steps=total)
+
+    ckpt = _killed_run(mod, key, problem, cfg, total, cut, tmp_path / name)
     saved = json.loads((ckpt / "meta.json").read_text())["step"]
     assert saved == cut - cut % 2
     resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=ckpt, checkpoint_every=2)
@@ -174,25 +181,7 @@ def test_resume_across_the_relaxation_restart(name: str, tmp_path: Path) -> None
     assert phases.index(1) + 1 == switch  # the step that restarted on the problem itself
     assert np.all(np.isinf(full.history["best_f"][: switch - 1]))
 
-    class Interrupt(Exception):
-        pass
-
-    def crash(step: int, state, record) -> None:
-        if step == cut:
-            raise Interrupt
-
-    ckpt = tmp_path / name
-    with pytest.raises(Interrupt):
-        run(
-            mod,
-            key,
-            problem,
-            cfg,
-            max_steps=total,
-            callback=crash,
-            checkpoint_dir=ckpt,
-            checkpoint_every=2,
-        )
+    ckpt = _killed_run(mod, key, problem, cfg, total, cut, tmp_path / name)
     saved = load_state(ckpt / "state.npz", full.state)
     assert int(saved.phase) == 0  # the checkpoint is from the relaxation stage
     resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=ckpt, checkpoint_every=2)
