@@ -3,17 +3,16 @@
 Public API (everything else may change without notice):
     Evaluator, Task, EnergyReport        the cost and constraints (energy.py)
     ArmParams, JOINT_NAMES, COEFFICIENT_SETS, box_bounds   parameters with their sources (params.py)
-    joint_states, arrival_error_deg      S-curve trajectories (trajectory.py)
-    torque_fn, dh_frames                 inverse dynamics backends (dynamics.py)
-    mjcf_xml, mj_model, ASSET_PATH       the MJCF model (model.py)
-    calibrate_spring_stiffness           the spring calibration (calibrate.py)
-    make_problem, Formulation, optimize  the optimization problem and its runner (problem.py, optimize.py)
+    joint_states, arrival_error_deg      S-curve trajectories (physics/trajectory.py)
+    torque_fn, dh_frames                 inverse dynamics backends (physics/dynamics.py)
+    mjcf_xml, mj_model, ASSET_PATH       the MJCF model (physics/model.py)
+    calibrate_spring_stiffness           the spring calibration (studies/calibrate.py)
+    make_problem, Formulation            the optimization problem (problem.py)
+    optimize                             one optimization run (studies/optimization.py)
     validate_coefficients, bounds_violations, cpu_compiler_options
 """
 
-from .calibrate import calibrate_spring_stiffness
-from .dynamics import dh_frames, torque_fn
-from .energy import (
+from baxter_jax.energy import (
     EnergyReport,
     Evaluator,
     Task,
@@ -21,11 +20,13 @@ from .energy import (
     cpu_compiler_options,
     validate_coefficients,
 )
-from .model import ASSET_PATH, mj_model, mjcf_xml
-from .optimize import optimize
-from .params import COEFFICIENT_SETS, JOINT_NAMES, ArmParams, box_bounds
-from .problem import Formulation, make_problem
-from .trajectory import arrival_error_deg, joint_states
+from baxter_jax.params import COEFFICIENT_SETS, JOINT_NAMES, ArmParams, box_bounds
+from baxter_jax.physics.dynamics import dh_frames, torque_fn
+from baxter_jax.physics.model import ASSET_PATH, mj_model, mjcf_xml
+from baxter_jax.physics.trajectory import arrival_error_deg, joint_states
+from baxter_jax.problem import Formulation, make_problem
+from baxter_jax.studies.calibrate import calibrate_spring_stiffness
+from baxter_jax.studies.optimization import optimize
 
 __all__ = [
     "ASSET_PATH",

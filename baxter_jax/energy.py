@@ -20,9 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import params, sharding, timeloop, trajectory
-from .dynamics import BACKENDS, torque_fn
-from .params import ArmParams
+from baxter_jax import params
+from baxter_jax.params import ArmParams
+from baxter_jax.physics import timeloop, trajectory
+from baxter_jax.physics.dynamics import BACKENDS, torque_fn
+from baxter_jax.util import sharding
 
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 ENERGY_MEASURES = ("abs", "positive")

@@ -31,9 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import params, sharding
-from .energy import EnergyReport, Evaluator, cpu_compiler_options
-from .optim import BoxProblem
+from baxter_jax import params
+from baxter_jax.energy import EnergyReport, Evaluator, cpu_compiler_options
+from baxter_jax.optim import BoxProblem
+from baxter_jax.util import sharding
 
 __all__ = [
     "PRESETS",

@@ -17,7 +17,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 
 from baxter_jax import Evaluator, box_bounds
-from baxter_jax.info import run_info
+from baxter_jax.util.info import run_info
 
 
 def main() -> None:

@@ -3,7 +3,7 @@
     python benchmarks/optimizers.py [--methods ga,cmaes,multistart] [--presets paper,paper-t5,strict]
                                     [--seeds 0,1,2] [--budget N] [--out FILE.json]
 
-Each row is the `best.json` record of `baxter_jax.optimize.optimize` without its full report:
+Each row is the `best.json` record of `baxter_jax.studies.optimization.optimize` without its full report:
 best energy, coefficients, evaluations, wall time, strict feasibility. Compiled steps are reused
 across seeds. A summary per (preset, method) gives the best of the seeds and the spread.
 """
@@ -12,8 +12,8 @@ import argparse
 import json
 import time
 
-from baxter_jax.info import run_info
-from baxter_jax.optimize import optimize
+from baxter_jax.studies.optimization import optimize
+from baxter_jax.util.info import run_info
 
 KEEP = (
     "method",

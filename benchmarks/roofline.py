@@ -9,7 +9,7 @@ fusions/kernels in its optimized HLO, then reports the fraction of the given pea
 memory bandwidth that the measured time reaches. Peaks default to an H100 SXM's datasheet values
 (67 TFLOP/s FP32 without tensor cores, 3.35 TB/s HBM3); pass your device's.
 
-``--time-block K`` (K < 1201) times the looped path (:mod:`baxter_jax.timeloop`). XLA's cost
+``--time-block K`` (K < 1201) times the looped path (:mod:`baxter_jax.physics.timeloop`). XLA's cost
 analysis counts a loop body once, not once per iteration, so the row also gives the counts of the
 vectorized pass of the same chunk (the same arithmetic) and takes its operations per point for the
 fraction of peak; the looped path's device-memory traffic is reported as XLA counts it, times the
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from baxter_jax import Evaluator, box_bounds, cpu_compiler_options
-from baxter_jax.info import run_info
+from baxter_jax.util.info import run_info
 
 
 def _compiled(ev: Evaluator, B, C):

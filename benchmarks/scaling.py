@@ -15,11 +15,11 @@ An :class:`~baxter_jax.Evaluator` then splits every chunk over the N devices by 
 
 Rows (``kind``):
 
-- ``energy``: ``Evaluator.evaluate`` end to end (as :mod:`baxter_jax.bench` times it: input
+- ``energy``: ``Evaluator.evaluate`` end to end (as :mod:`baxter_jax.studies.bench` times it: input
   checks, copies, every chunk; best of the calls after the first), at every ``--batches`` size
   (strong scaling: same batch on every device count) and at ``--weak-batch`` x N (weak scaling);
 - ``value_and_grad``: ``Evaluator.energy_and_grad`` at every ``--grad-batches`` size;
-- ``ga``: :func:`baxter_jax.optimize.optimize` ``("ga", "paper", seed=0)`` with the study's GA
+- ``ga``: :func:`baxter_jax.studies.optimization.optimize` ``("ga", "paper", seed=0)`` with the study's GA
   settings at population ``--ga-population`` for ``--ga-generations`` generations, in float64;
   ``first_call_s`` is the first run (compiles), ``wall_s`` a second, identical run; the best
   energy and point must be the same on every device count.
@@ -106,7 +106,7 @@ def _evaluator(args: argparse.Namespace, dtype: str):
 def _throughput_rows(args: argparse.Namespace) -> list[dict]:
     import jax
 
-    from baxter_jax.bench import _random_batch, _timed
+    from baxter_jax.studies.bench import _random_batch, _timed
 
     n = len(jax.devices())
     ev = _evaluator(args, args.dtype)
@@ -143,7 +143,7 @@ def _throughput_rows(args: argparse.Namespace) -> list[dict]:
 def _ga_rows(args: argparse.Namespace) -> list[dict]:
     import jax
 
-    from baxter_jax.optimize import optimize
+    from baxter_jax.studies.optimization import optimize
 
     n = len(jax.devices())
     ev = _evaluator(args, "float64")
@@ -193,7 +193,7 @@ def _worker(args: argparse.Namespace) -> None:
 
     if args.worker == "ga" or args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    from baxter_jax.info import run_info
+    from baxter_jax.util.info import run_info
 
     rows = _throughput_rows(args) if args.worker == "throughput" else _ga_rows(args)
     info = run_info()
@@ -332,7 +332,7 @@ def main(argv: list[str] | None = None) -> None:
         _plot(args.replot.with_suffix(".png"), settings, record["rows"], record["summary"])
         print(f"wrote {args.replot.with_suffix('.png')}")
         return
-    from baxter_jax.info import versions  # not run_info: JAX must not claim the GPUs here
+    from baxter_jax.util.info import versions  # not run_info: JAX must not claim the GPUs here
 
     t0 = time.perf_counter()
     load_start = os.getloadavg()

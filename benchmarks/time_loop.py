@@ -26,8 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from baxter_jax import Evaluator, params, trajectory
-from baxter_jax.info import run_info
+from baxter_jax import Evaluator, params
+from baxter_jax.physics import trajectory
+from baxter_jax.util.info import run_info
 
 
 def looped_energy(ev: Evaluator, B, C, block: int):

@@ -29,8 +29,8 @@ jax.config.update("jax_enable_x64", True)
 
 from baxter_jax import Evaluator, sharding  # the x64 switch above comes first
 from baxter_jax.energy import Task
-from baxter_jax.optimize import optimize
 from baxter_jax.problem import make_problem
+from baxter_jax.studies.optimization import optimize
 
 N_ROWS = 50  # divisible by neither 3 nor 4 devices
 PER_DEVICE = 8  # rows per device per chunk: XLA:CPU's rounding depends on a chunk's row count

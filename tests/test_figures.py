@@ -1,4 +1,4 @@
-"""Trajectory export (100 Hz CSV + JSON) and the reproduction's PNG figures (baxter_jax.figures)."""
+"""Trajectory export (100 Hz CSV + JSON) and the reproduction's PNG figures (baxter_jax.pipeline.figures)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,10 @@ import pytest
 import scipy.integrate
 from conftest import rel_err
 
-from baxter_jax import Evaluator, Task, figures, params
-from baxter_jax.optimize import HISTORY_COLUMNS, evaluator_for, optimize
+from baxter_jax import Evaluator, Task, params
+from baxter_jax.pipeline import figures
+from baxter_jax.studies.common import evaluator_for
+from baxter_jax.studies.optimization import HISTORY_COLUMNS, optimize
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SETS = {

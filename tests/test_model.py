@@ -1,5 +1,7 @@
 """The MJCF model: generator vs asset, structure, kinematics vs the DH table, the spring."""
 
+import pathlib
+
 import jax
 import mujoco
 import numpy as np
@@ -7,11 +9,11 @@ import pytest
 from mujoco import mjx
 
 from baxter_jax import ASSET_PATH, ArmParams, dh_frames, mj_model, mjcf_xml, params
-from baxter_jax.model import END_EFFECTOR_SITE
+from baxter_jax.physics.model import END_EFFECTOR_SITE
 
 
 def test_generator_reproduces_checked_in_asset():
-    assert ASSET_PATH.read_text() == mjcf_xml(), "run: baxter-jax model --write"
+    assert pathlib.Path(ASSET_PATH).read_text() == mjcf_xml(), "run: baxter-jax model --write"
 
 
 def test_compiled_structure():

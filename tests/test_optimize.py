@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 
 from baxter_jax import cli, params
-from baxter_jax.dynamics import BACKENDS
-from baxter_jax.optimize import evaluator_for, optimize
-from baxter_jax.progress import ProgressBar
+from baxter_jax.physics.dynamics import BACKENDS
+from baxter_jax.studies.common import evaluator_for
+from baxter_jax.studies.optimization import optimize
+from baxter_jax.util.progress import ProgressBar
 
 FAST = "rnea" if "rnea" in BACKENDS else "mjx"
 SAMPLES = 121
@@ -160,7 +161,9 @@ def strict_relaxed(ev, monkeypatch):
     """The runner's strict problem with the energy alone (same box) as its relaxation."""
     from baxter_jax.problem import Formulation, make_problem
 
-    runner = importlib.import_module("baxter_jax.optimize")  # the module, not the function
+    runner = importlib.import_module(
+        "baxter_jax.studies.optimization"
+    )  # the module, not the function
     formulation = Formulation("strict")
     problem = make_problem(formulation, ev)
     if problem.relaxation is None:
@@ -327,7 +330,8 @@ def test_float32_runs_do_not_depend_on_x64():
     draws and hyperparameters take the problem's dtype."""
     code = f"""
 import json, sys
-from baxter_jax.optimize import evaluator_for, optimize
+from baxter_jax.studies.common import evaluator_for
+from baxter_jax.studies.optimization import optimize
 small = json.loads(sys.argv[1])
 ev = evaluator_for(backend={FAST!r}, dtype="float32", n_samples={SAMPLES})
 out = {{m: optimize(m, "strict", 3, b, options=o, evaluator=ev, progress=False)

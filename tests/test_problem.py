@@ -12,8 +12,8 @@ import pytest
 from conftest import rel_err
 
 from baxter_jax import Evaluator, Task, cpu_compiler_options, params
-from baxter_jax.dynamics import BACKENDS
 from baxter_jax.optim.base import evaluate_scaled
+from baxter_jax.physics.dynamics import BACKENDS
 from baxter_jax.problem import (
     PENALTY_WEIGHT_J,
     Formulation,

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from conftest import rel_err
 
-from baxter_jax import Evaluator, Task, box_bounds, params, reproduce
-from baxter_jax import experiment as ex
+from baxter_jax import Evaluator, Task, box_bounds, params
 from baxter_jax.cli import main
+from baxter_jax.pipeline import experiment as ex
+from baxter_jax.pipeline import runner as reproduce
 
 REPO = Path(__file__).resolve().parents[1]
 EXPERIMENTS = REPO / "experiments"

@@ -1,4 +1,4 @@
-"""`baxter-jax sensitivity` and the energy's sensitivity functions (baxter_jax/sensitivity_cli.py).
+"""`baxter-jax sensitivity` and the energy's sensitivity functions (baxter_jax/studies/sensitivity.py).
 
 Exactness is claimed in float64 on a coarse time grid (121 samples), where the energy is the same
 smooth function of B and C as on the default grid; one end-to-end energy run uses the CLI's own
@@ -17,11 +17,11 @@ import pytest
 
 from baxter_jax import Evaluator, Task
 from baxter_jax.cli import main
+from baxter_jax.problem import SCALE as VARIABLE_SCALE
+from baxter_jax.problem import VARIABLE_NAMES
 from baxter_jax.sensitivity import GradientResult, SobolResult
 from baxter_jax.sensitivity.analytic import ishigami_dgsm, ishigami_indices
-from baxter_jax.sensitivity_cli import (
-    VARIABLE_NAMES,
-    VARIABLE_SCALE,
+from baxter_jax.studies.sensitivity import (
     ProgressBar,
     build_record,
     energy_box,
@@ -189,7 +189,14 @@ def test_energy_outputs_written(tmp_path, grad_result, sobol_result, capsys):
             method=method, function="energy", preset="paper", seed=0, n_bootstrap=20
         )
         rec = build_record(
-            args, result, Evaluator(Task(n_samples=121), dtype="float64"), wall_s=1.0
+            "energy",
+            method,
+            result,
+            Evaluator(Task(n_samples=121), dtype="float64"),
+            wall_s=1.0,
+            preset="paper",
+            seed=0,
+            n_bootstrap=20,
         )
         json.dumps(rec)
         assert set(rec["claims"]) >= ({"total"} if method == "sobol" else {"raw_mean_abs"})
@@ -207,7 +214,7 @@ def test_energy_outputs_written(tmp_path, grad_result, sobol_result, capsys):
             VARIABLE_NAMES
         )
         rows = (tmp_path / method / "results.csv").read_text().splitlines()
-        assert len(rows) == 15 and rows[1].startswith("B1,")
+        assert len(rows) == 15 and rows[1].startswith("B_s0,")
 
 
 def test_energy_sobol_end_to_end_cli(tmp_path, capsys):
@@ -232,11 +239,11 @@ def test_study_claims_are_computed():
     v = np.linspace(1.0, 0.1, 14)  # B1 > B2 > ... > C7
     c = study_claims(VARIABLE_NAMES, v)
     assert c["b_dominates_c"] and c["every_b_above_every_c"] and c["b1_b2_dominate"]
-    assert c["top_two"] == ["B1", "B2"] and c["rank_of_b2"] == 2
+    assert c["top_two"] == ["B_s0", "B_s1"] and c["rank_of_b2"] == 2
     w = v.copy()
     w[7] = 5.0  # C1 on top
     c = study_claims(VARIABLE_NAMES, w)
-    assert not c["b1_b2_dominate"] and c["top_two"] == ["C1", "B1"] and c["rank_of_b2"] == 3
+    assert not c["b1_b2_dominate"] and c["top_two"] == ["C_s0", "B_s0"] and c["rank_of_b2"] == 3
     assert not c["every_b_above_every_c"]
     w = np.r_[np.full(7, 0.01), np.full(7, 1.0)]
     assert not study_claims(VARIABLE_NAMES, w)["b_dominates_c"]

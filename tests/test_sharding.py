@@ -1,4 +1,4 @@
-"""Data parallelism over candidate batches (baxter_jax.sharding) on forced CPU host devices.
+"""Data parallelism over candidate batches (baxter_jax.util.sharding) on forced CPU host devices.
 
 The helpers and `distributed_init`'s validation run in this process (one device). Everything
 with several devices runs in subprocesses (tests/_sharding_worker.py): JAX fixes its device count
@@ -30,7 +30,8 @@ import numpy as np
 import pytest
 from conftest import rel_err
 
-from baxter_jax import Evaluator, sharding
+from baxter_jax import Evaluator
+from baxter_jax.util import sharding
 
 WORKER = Path(__file__).with_name("_sharding_worker.py")
 TIMEOUT_S = 600

@@ -6,8 +6,8 @@ import jax
 import pytest
 
 from baxter_jax.cli import main
-from baxter_jax.optimize import evaluator_for
-from baxter_jax.stepsize import CSV_COLUMNS, parse_steps, stepsize_study
+from baxter_jax.studies.common import evaluator_for
+from baxter_jax.studies.stepsize import CSV_COLUMNS, parse_steps, stepsize_study
 
 SMALL = {"n_sobol": 32, "n_uniform": 0}
 D = 14

@@ -7,7 +7,7 @@ import pytest
 from conftest import random_coefficients, rel_err
 
 from baxter_jax import Evaluator, Task
-from baxter_jax.timeloop import blocks
+from baxter_jax.physics.timeloop import blocks
 
 
 def test_blocks_weights_are_the_trapezoid_rule():

@@ -14,6 +14,8 @@ import jax
 import numpy as np
 from scipy.stats import qmc
 
+from baxter_jax.util.batching import padded_chunks
+
 SeedLike = int | jax.Array
 
 
@@ -119,23 +121,6 @@ def check_finite(values: np.ndarray, points: np.ndarray | None, what: str) -> No
             f"{what} is not finite (NaN or inf) at {bad.size} of {values.shape[0]} rows; "
             f"first at row {j}{where}, value = {flat[j].tolist()}"
         )
-
-
-def padded_chunks(x: np.ndarray, chunk_size: int):
-    """Yield ``(chunk, n_valid)``: row chunks of ``x`` (n, d), the last one padded.
-
-    Every chunk has the same number of rows (``min(chunk_size, n)``) so that a jitted function
-    compiles once; the padding repeats the last row and ``n_valid`` says how many rows are real.
-    """
-    n = x.shape[0]
-    size = min(chunk_size, n)
-    for start in range(0, n, size):
-        chunk = x[start : start + size]
-        n_valid = chunk.shape[0]
-        if n_valid < size:
-            pad = np.repeat(chunk[-1:], size - n_valid, axis=0)
-            chunk = np.concatenate([chunk, pad], axis=0)
-        yield chunk, n_valid
 
 
 def evaluate_in_chunks(

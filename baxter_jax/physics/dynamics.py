@@ -25,9 +25,9 @@ from jax import Array
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from . import rnea
-from .model import mj_model
-from .params import ArmParams
+from baxter_jax.params import ArmParams
+from baxter_jax.physics import rnea
+from baxter_jax.physics.model import mj_model
 
 TorqueFn = Callable[[Array, Array, Array], Array]
 BACKENDS = ("mjx", "rnea", "lagrange")

@@ -25,8 +25,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from . import params
-from .energy import Evaluator, Task, trapezoid, validate_coefficients
+from baxter_jax import params
+from baxter_jax.energy import Evaluator, Task, trapezoid, validate_coefficients
 
 __all__ = [
     "CONVERGENCE_COLUMNS",

@@ -17,10 +17,10 @@ import jax
 import mujoco
 import numpy as np
 
-from . import params
-from .energy import Evaluator
-from .info import run_info
-from .model import mj_model
+from baxter_jax import params
+from baxter_jax.energy import Evaluator
+from baxter_jax.physics.model import mj_model
+from baxter_jax.util.info import run_info
 
 
 def _random_batch(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -40,39 +40,36 @@ the folder later to finish it.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
 import dataclasses
-import functools
-import inspect
+import io
 import json
 import math
 import os
 import sys
 import time
-import warnings
 from typing import Any
 
 import jax
 import numpy as np
 
-from . import params
-from .energy import Evaluator, Task, bounds_violations
-from .info import run_info
-from .optim import base, cmaes, ga, multistart
-from .problem import PRESETS, VARIABLE_NAMES, Formulation, make_problem
-from .progress import ProgressBar
+from baxter_jax import params
+from baxter_jax.energy import Evaluator
+from baxter_jax.optim import base, cmaes, ga, multistart
+from baxter_jax.problem import PRESETS, VARIABLE_NAMES, Formulation, make_problem
+from baxter_jax.studies.common import (
+    REFERENCE_SETS,
+    evaluate_record,
+    evaluate_rows,
+    evaluator_for,
+    feasible,
+)
+from baxter_jax.util.info import run_info
+from baxter_jax.util.io import write_json_atomic, write_text_atomic
+from baxter_jax.util.progress import ProgressBar
 
-__all__ = [
-    "DEFAULT_OPTIONS",
-    "METHODS",
-    "add_parser",
-    "evaluate_record",
-    "evaluator_for",
-    "optimize",
-    "run",
-]
+__all__ = ["DEFAULT_OPTIONS", "METHODS", "optimize", "optimizer_config"]
 
 METHODS = {"ga": ga, "cmaes": cmaes, "multistart": multistart}
 # Runner defaults on top of each module's Config defaults (the GA's are the study's settings).
@@ -102,7 +99,6 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
         "relaxed_fraction": 0.5,
     },
 }
-REFERENCE_SETS = ("nominal", "paper-ga", "paper-gs")
 CHECKPOINT = "checkpoint"
 HISTORY_COLUMNS = (
     "step",
@@ -112,46 +108,6 @@ HISTORY_COLUMNS = (
     "gradient_evaluations",
     "wall_s",
 )
-
-
-def evaluator_for(
-    backend: str | None = None,
-    dtype: str | None = None,
-    t_final_s: float = params.T_FINAL_S,
-    n_samples: int = params.N_SAMPLES,
-    spring_stiffness: float = params.SPRING_STIFFNESS_N_M,
-    energy_measure: str = "abs",
-) -> Evaluator:
-    """A cached :class:`Evaluator` (so repeated runs reuse its compiled functions and problems).
-
-    ``backend=None``: the Evaluator's default; ``dtype=None``: float64 if ``jax_enable_x64`` is
-    on, else float32.
-    """
-    if backend is None:
-        backend = inspect.signature(Evaluator).parameters["backend"].default
-    if dtype is None:
-        dtype = "float64" if jax.config.jax_enable_x64 else "float32"
-    return _evaluator(
-        backend, dtype, float(t_final_s), int(n_samples), float(spring_stiffness), energy_measure
-    )
-
-
-@functools.cache
-def _evaluator(
-    backend: str,
-    dtype: str,
-    t_final_s: float,
-    n_samples: int,
-    spring_stiffness: float,
-    energy_measure: str,
-) -> Evaluator:
-    return Evaluator(
-        Task(t_final_s=t_final_s, n_samples=n_samples),
-        params.ArmParams().replace(spring_stiffness=spring_stiffness),
-        backend=backend,
-        dtype=dtype,
-        energy_measure=energy_measure,
-    )
 
 
 _PROBLEMS: dict[tuple[int, Formulation], tuple[Evaluator, base.BoxProblem]] = {}
@@ -165,79 +121,22 @@ def _problem(evaluator: Evaluator, formulation: Formulation) -> base.BoxProblem:
     return _PROBLEMS[key][1]
 
 
-def evaluator_settings(evaluator: Evaluator) -> dict[str, Any]:
-    """The settings of an evaluator that determine its numbers (the `evaluate --json` settings)."""
-    return evaluator.settings()
-
-
-def _evaluate_padded(evaluator: Evaluator, B: np.ndarray, C: np.ndarray):
-    """``evaluator.evaluate`` of (n, 7) rows, padded to a full chunk so one compile serves all n."""
-    n = B.shape[0]
-    pad = max(0, evaluator.chunk_size - n)
-    B = np.concatenate([B, np.repeat(B[-1:], pad, axis=0)])
-    C = np.concatenate([C, np.repeat(C[-1:], pad, axis=0)])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # out-of-box points are reported in bounds_violations
-        report = evaluator.evaluate(B, C)
-    return type(report)(*(np.asarray(f)[:n] for f in report))
-
-
-def evaluate_record(
-    evaluator: Evaluator, B, C, name: str = "optimized", report=None
-) -> dict[str, Any]:
-    """The `baxter-jax evaluate --json` fields of one coefficient set (B, C each (7,))."""
-    B, C = np.asarray(B, np.float64), np.asarray(C, np.float64)
-    if report is None:
-        report = _evaluate_padded(evaluator, B[None], C[None])
-        report = type(report)(*(f[0] for f in report))
-    violations = bounds_violations(B, C)
-    return {
-        "coefficients": name,
-        "B": B.tolist(),
-        "C": C.tolist(),
-        "energy_J": float(report.energy_J),
-        "energy_per_joint_J": np.asarray(report.energy_per_joint_J).tolist(),
-        "peak_abs_torque_Nm": np.asarray(report.peak_abs_torque_Nm).tolist(),
-        "peak_abs_velocity_rad_s": np.asarray(report.peak_abs_velocity_rad_s).tolist(),
-        "arrival_error_deg": np.asarray(report.arrival_error_deg).tolist(),
-        "torque_limit_ok": bool(report.torque_limit_ok),
-        "velocity_limit_ok": bool(report.velocity_limit_ok),
-        "arrival_ok": bool(report.arrival_ok),
-        "within_paper_bounds": not violations,
-        "bounds_violations": violations,
-        "settings": evaluator_settings(evaluator),
-    }
-
-
-def _feasible(record: dict[str, Any]) -> bool:
-    return record["torque_limit_ok"] and record["velocity_limit_ok"] and record["arrival_ok"]
-
-
 def _json_normal(obj: Any) -> Any:
     """obj as it reads back from JSON (tuples -> lists), for comparisons with a stored config."""
     return json.loads(json.dumps(obj))
 
 
-def _write_json(path: str, obj: Any) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1)
-        fh.write("\n")
-    os.replace(tmp, path)
-
-
 def _write_history(path: str, history: dict[str, Any]) -> None:
     keys = ("step", "best_f", "mean_f", "n_fev", "n_gev", "wall_s")
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(HISTORY_COLUMNS)
-        for row in zip(*(history[k] for k in keys)):
-            writer.writerow([repr(v) if isinstance(v, float) else v for v in row])
-    os.replace(tmp, path)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(HISTORY_COLUMNS)
+    for row in zip(*(history[k] for k in keys)):
+        writer.writerow([repr(v) if isinstance(v, float) else v for v in row])
+    write_text_atomic(path, buffer.getvalue())
 
 
-def _optimizer_config(method: str, budget: int | None, options: dict[str, Any]) -> Any:
+def optimizer_config(method: str, budget: int | None, options: dict[str, Any]) -> Any:
     """The effective Config: runner defaults, then ``options``, then the budget's generations."""
     module = METHODS[method]
     merged = {**DEFAULT_OPTIONS[method], **options}
@@ -341,7 +240,7 @@ def optimize(
         if penalty_weight_J is None
         else Formulation(preset, penalty_weight_J=penalty_weight_J)
     )
-    config = _optimizer_config(method, budget, options)
+    config = optimizer_config(method, budget, options)
     evaluator = evaluator or evaluator_for()
     identity = _json_normal(
         {
@@ -351,7 +250,7 @@ def optimize(
             "budget_evaluations": budget,
             "optimizer_config": dataclasses.asdict(config),
             "penalty_weight_J": formulation.penalty_weight_J if formulation.penalized else None,
-            "model": evaluator_settings(evaluator),
+            "model": evaluator.settings(),
         }
     )
 
@@ -393,7 +292,7 @@ def optimize(
     cap = math.inf if budget is None else budget
     if ckpt is not None:
         stored.setdefault("parts", []).append(run_info())
-        _write_json(os.path.join(out_dir, "config.json"), stored)
+        write_json_atomic(os.path.join(out_dir, "config.json"), stored)
         wall_path = os.path.join(ckpt, "wall.json")
         if os.path.isfile(wall_path):
             with open(wall_path) as fh:
@@ -410,7 +309,7 @@ def optimize(
 
     def save_progress(history: dict[str, list]) -> None:
         wall_s = wall_before + time.perf_counter() - t_start
-        _write_json(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
+        write_json_atomic(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
         _write_history(os.path.join(out_dir, "history.csv"), history)
 
     def callback(step: int, state: Any, record: dict[str, float]) -> bool:
@@ -451,7 +350,7 @@ def optimize(
     minima = list(getattr(result, "minima", ()))
     rows_B = np.array([B] + [r[0] for r in refs] + [m.x[:7] for m in minima])
     rows_C = np.array([C] + [r[1] for r in refs] + [m.x[7:] for m in minima])
-    reports = _evaluate_padded(evaluator, rows_B, rows_C)
+    reports = evaluate_rows(evaluator, rows_B, rows_C)
     record = evaluate_record(evaluator, B, C, report=type(reports)(*(f[0] for f in reports)))
     references = {name: float(reports.energy_J[1 + i]) for i, name in enumerate(REFERENCE_SETS)}
     energy = record["energy_J"]
@@ -465,7 +364,7 @@ def optimize(
         "objective_J": float(result.fun),
         "B": B.tolist(),
         "C": C.tolist(),
-        "feasible_strict": _feasible(record),
+        "feasible_strict": feasible(record),
         "evaluations": result.n_fev,
         "gradient_evaluations": result.n_gev,
         "steps": len(history["step"]),
@@ -501,177 +400,8 @@ def optimize(
         ]
     if out_dir is not None:
         _write_history(os.path.join(out_dir, "history.csv"), history)
-        _write_json(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
-        _write_json(os.path.join(out_dir, "best.json"), best)
+        write_json_atomic(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
+        write_json_atomic(os.path.join(out_dir, "best.json"), best)
         if method == "multistart":
-            _write_json(os.path.join(out_dir, "minima.json"), best["minima"])
+            write_json_atomic(os.path.join(out_dir, "minima.json"), best["minima"])
     return best
-
-
-# ---- command line --------------------------------------------------------------------------
-
-
-def _option(text: str) -> tuple[str, Any]:
-    name, sep, value = text.partition("=")
-    if not sep or not name.strip():
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        parsed = json.loads(value)
-    except json.JSONDecodeError:
-        parsed = value
-    return name.strip(), parsed
-
-
-def add_parser(subparsers: Any, common: Any) -> argparse.ArgumentParser:
-    """Register `baxter-jax optimize`."""
-    from .cli import _model_options
-
-    parser = subparsers.add_parser(
-        "optimize",
-        help="minimize the energy with ga, cmaes or multistart (results folder, resumable)",
-        description="Minimize the energy over (B, C) with one method and one preset. "
-        "Progress goes to stderr; --json prints one JSON object on stdout.",
-    )
-    common(parser)
-    _model_options(parser)
-    parser.add_argument(
-        "--method", choices=tuple(METHODS), help="the optimizer (required unless --resume)"
-    )
-    parser.add_argument(
-        "--preset", choices=PRESETS, help="the formulation (default paper, or the resumed run's)"
-    )
-    parser.add_argument("--seed", type=int, help="PRNG seed (default 0, or the resumed run's)")
-    parser.add_argument(
-        "--budget",
-        type=int,
-        metavar="EVALS",
-        help="cap on energy evaluations (a gradient counts as one); GA and CMA-ES also get "
-        "as many generations as fit. Default: the method's own budget (GA: the study's "
-        "200 x 140 generations)",
-    )
-    parser.add_argument(
-        "--option",
-        type=_option,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a field of the method's Config (repeatable), e.g. population_size=40",
-    )
-    parser.add_argument(
-        "--penalty-weight",
-        type=float,
-        metavar="J",
-        help="strict preset: penalty weight in J per unit of normalized violation (default 100)",
-    )
-    parser.add_argument(
-        "--max-steps",
-        type=int,
-        metavar="K",
-        help="stop after K steps in total (generations; multistart: blocks of iterations) "
-        "without changing the run; finish it later with --resume",
-    )
-    parser.add_argument("--checkpoint-every", type=int, default=10, metavar="K")
-    parser.add_argument("--out", metavar="DIR", help="results folder (new)")
-    parser.add_argument("--resume", metavar="DIR", help="continue the run stored in DIR")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    return parser
-
-
-def _resumed_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Fill the options left at their defaults from the resumed run's config.json."""
-    from .cli import _model_options
-
-    model_parser = argparse.ArgumentParser()
-    _model_options(model_parser)
-    defaults = vars(model_parser.parse_args([]))
-    path = os.path.join(args.resume, "config.json")
-    if not os.path.isfile(path):
-        raise ValueError(f"cannot resume: {args.resume} holds no run (no config.json)")
-    with open(path) as fh:
-        stored = json.load(fh).get("run", {})
-    model = stored.get("model", {})
-    if model.get("dtype") == "float64" and not args.x64:
-        raise ValueError(f"the run in {args.resume} is float64: resume it with --x64")
-    for name, key in (
-        ("backend", "backend"),
-        ("tf", "t_final_s"),
-        ("samples", "n_samples"),
-        ("energy_measure", "energy_measure"),
-    ):
-        if getattr(args, name) == defaults[name] and key in model:
-            setattr(args, name, model[key])
-    if not args.no_spring and args.spring_stiffness is None and "spring_stiffness_N_m" in model:
-        args.spring_stiffness = model["spring_stiffness_N_m"]
-    for name in ("method", "preset", "seed"):
-        if getattr(args, name) is None:
-            setattr(args, name, stored.get(name))
-    if args.budget is None:
-        args.budget = stored.get("budget_evaluations")
-    if args.penalty_weight is None:
-        args.penalty_weight = stored.get("penalty_weight_J")
-    if not args.option and stored.get("method") == args.method:
-        # the stored effective config reproduces itself (budget-derived fields included)
-        args.option = list(stored.get("optimizer_config", {}).items())
-    return stored
-
-
-def run(args: argparse.Namespace) -> int:
-    """`baxter-jax optimize`: run, write the folder, print a summary or one JSON object."""
-    from .cli import _arm
-
-    if args.resume is not None:
-        _resumed_settings(args)
-    if args.method is None:
-        raise ValueError("--method is required (ga, cmaes or multistart) unless --resume DIR")
-    method = args.method
-    preset = "paper" if args.preset is None else args.preset
-    seed = 0 if args.seed is None else args.seed
-    arm = _arm(args)
-    evaluator = evaluator_for(
-        backend=args.backend,
-        dtype="float64" if args.x64 else "float32",
-        t_final_s=args.tf,
-        n_samples=args.samples,
-        spring_stiffness=arm.spring_stiffness,
-        energy_measure=args.energy_measure,
-    )
-    best = optimize(
-        method,
-        preset,
-        seed,
-        args.budget,
-        options=dict(args.option),
-        evaluator=evaluator,
-        penalty_weight_J=args.penalty_weight,
-        max_steps=args.max_steps,
-        out_dir=args.out,
-        resume_dir=args.resume,
-        checkpoint_every=args.checkpoint_every,
-        progress=not args.no_progress,
-    )
-    if args.json:
-        print(json.dumps({**best, **run_info()}))
-        return 0
-    refs = best["references_J"]
-    print(
-        f"{method} on preset '{preset}', seed {seed}: best energy {best['best_energy_J']:.6f} J "
-        f"({best['saving_vs_nominal_percent']:.3f} % below nominal {refs['nominal']:.6f} J)"
-    )
-    print(
-        f"Table 5 in this model: paper-ga {refs['paper-ga']:.6f} J, paper-gs "
-        f"{refs['paper-gs']:.6f} J; beats them: {best['beats']['paper-ga']}, "
-        f"{best['beats']['paper-gs']}"
-    )
-    print("B = " + ", ".join(f"{b:.6g}" for b in best["B"]))
-    print("C = " + ", ".join(f"{c:.6g}" for c in best["C"]))
-    print(
-        f"feasible under strict: {best['feasible_strict']}; evaluations {best['evaluations']} "
-        f"(+{best['gradient_evaluations']} gradients), {best['steps']}/{best['total_steps']} "
-        f"steps, stop: {best['stop']} ({best['reason']}), {best['wall_s']:.1f} s"
-    )
-    if method == "multistart":
-        print(f"distinct local minima: {len(best['minima'])}")
-    if best["out_dir"]:
-        print(f"results in {best['out_dir']}")
-    return 0

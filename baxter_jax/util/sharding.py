@@ -31,10 +31,11 @@ import os
 from collections.abc import Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from baxter_jax.util.batching import chunk_rows, pad_to_multiple
 
 __all__ = [
     "AXIS",
@@ -68,36 +69,6 @@ def batch_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
 def batch_sharding(mesh: Mesh) -> NamedSharding:
     """Rows (leading axis) split evenly over the mesh's "batch" axis, other axes whole."""
     return NamedSharding(mesh, PartitionSpec(AXIS))
-
-
-def pad_to_multiple(x: np.ndarray | jax.Array, k: int) -> tuple[np.ndarray | jax.Array, int]:
-    """Pad rows of x (n, ...) to a multiple of k by repeating the last row; returns (x, n).
-
-    numpy in, numpy out; jax (also traced) in, jax out. The repeated row keeps every padded lane
-    finite; drop it with ``[:n]``.
-    """
-    if int(k) != k or k < 1:
-        raise ValueError(f"pad_to_multiple needs a positive integer k, got {k!r}")
-    n = x.shape[0]
-    if n == 0:
-        raise ValueError("pad_to_multiple needs at least one row to repeat, got shape (0, ...)")
-    pad = -n % int(k)
-    if pad:
-        xp = np if isinstance(x, np.ndarray) else jnp
-        x = xp.concatenate([x, xp.repeat(x[-1:], pad, axis=0)])
-    return x, n
-
-
-def chunk_rows(n: int, chunk_size: int, n_devices: int = 1) -> int:
-    """Rows per chunk for n rows: at most ``chunk_size``, and a multiple of ``n_devices``.
-
-    ``chunk_size`` counts the whole chunk (all devices together), so memory stays bounded: the
-    result is ``min(n rounded up, chunk_size rounded down)`` to multiples of ``n_devices``, and at
-    least ``n_devices`` (one row per device) when ``chunk_size < n_devices``.
-    """
-    k = int(n_devices)
-    cap = max(k, chunk_size // k * k)
-    return min(cap, -(-max(n, 1) // k) * k)
 
 
 def shard_batch(x: np.ndarray | jax.Array, mesh: Mesh) -> tuple[jax.Array, int]:

@@ -18,24 +18,23 @@ compares with its analytic indices: a self-check of the estimators.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
-import json
+import io
 import math
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.stats import norm
 
-from . import params
-from .dynamics import BACKENDS
-from .progress import ProgressBar
-from .sensitivity import (
+from baxter_jax import params
+from baxter_jax.energy import Evaluator
+from baxter_jax.problem import PRESETS, SCALE, VARIABLE_NAMES, Formulation
+from baxter_jax.sensitivity import (
     GradientResult,
     SobolResult,
     gradient_sensitivity,
@@ -43,41 +42,32 @@ from .sensitivity import (
     sobol_design,
     sobol_indices,
 )
-from .sensitivity._common import check_n, padded_chunks
-from .sensitivity.analytic import (
+from baxter_jax.sensitivity._common import check_n, padded_chunks
+from baxter_jax.sensitivity.analytic import (
     ISHIGAMI_LOWER,
     ISHIGAMI_UPPER,
     ishigami,
     ishigami_dgsm,
     ishigami_indices,
 )
+from baxter_jax.studies.common import evaluator_for
+from baxter_jax.util.io import write_json_atomic, write_text_atomic
+from baxter_jax.util.progress import ProgressBar
 
-PRESETS: tuple[str, ...] = ("paper", "paper-t5", "strict")
 METHODS: tuple[str, ...] = ("gradient", "sobol")
 FUNCTIONS: tuple[str, ...] = ("energy", "ishigami")
 SAMPLINGS: tuple[str, ...] = ("sobol", "uniform")
-
-VARIABLE_NAMES: tuple[str, ...] = tuple(f"B{j + 1}" for j in range(params.N_JOINTS)) + tuple(
-    f"C{j + 1}" for j in range(params.N_JOINTS)
-)
-# The study's scaled variables u = x * scale (Eqs. 17-18): B * 1e4, C * 1e2.
-VARIABLE_SCALE = np.array([params.B_SCALE] * params.N_JOINTS + [params.C_SCALE] * params.N_JOINTS)
 ISHIGAMI_NAMES: tuple[str, ...] = ("x1", "x2", "x3")
 
 
 def energy_box(preset: str) -> tuple[np.ndarray, np.ndarray]:
-    """The preset's box as (lower, upper), each (14,): B_1..B_7 then C_1..C_7."""
-    b_lo, b_hi, c_lo, c_hi = params.box_bounds(preset)
-    return np.concatenate([b_lo, c_lo]), np.concatenate([b_hi, c_hi])
+    """The preset's box as (lower, upper), each (14,): B_s0..B_w2 then C_s0..C_w2."""
+    return Formulation(preset).bounds()
 
 
-def _default_evaluator(backend: str = "rnea"):
+def _default_evaluator(backend: str = "rnea") -> Evaluator:
     """The default task and model, in float64 when 64-bit JAX is on, else float32."""
-    import jax
-
-    from .energy import Evaluator
-
-    return Evaluator(backend=backend, dtype="float64" if jax.config.jax_enable_x64 else "float32")
+    return evaluator_for(backend=backend)
 
 
 def _check_choice(value: str, choices: Sequence[str], what: str) -> str:
@@ -107,7 +97,7 @@ def energy_gradient_sensitivity(
         progress: draw a progress bar on stderr.
 
     Returns:
-        A `GradientResult` over the 14 variables B1..B7, C1..C7 (raw units: J per unit of B_i or
+        A `GradientResult` over the 14 variables B_s0..B_w2, C_s0..C_w2 (raw units: J per unit of B_i or
         C_i; `scaled`: J per unit of B_i * 1e4 or C_i * 1e2), with the samples kept (`points`
         (N, 14), `values` (N,) in J, `gradients` (N, 14)).
     """
@@ -137,7 +127,7 @@ def energy_gradient_sensitivity(
         method=method,
         seed=seed,
         chunk_size=chunk,
-        scale=VARIABLE_SCALE,
+        scale=SCALE,
         keep_samples=True,
     )
 
@@ -282,7 +272,7 @@ def energy_sobol(
         progress: draw a progress bar on stderr.
 
     Returns:
-        An :class:`EnergySobolResult` (a `SobolResult` over B1..B7, C1..C7 plus the constraints).
+        An :class:`EnergySobolResult` (a `SobolResult` over B_s0..B_w2, C_s0..C_w2 plus the constraints).
     """
     lower, upper = energy_box(preset)
     design = sobol_design(seed, lower, upper, n)
@@ -336,7 +326,7 @@ def study_claims(names: Sequence[str], values: Any, ci: Any | None = None) -> di
         "b_dominates_c": bool(pos[:j].sum() > pos[j:].sum()),
         "every_b_above_every_c": bool(v[:j].min() > v[j:].max()),
         "top_two": top_two,
-        "b1_b2_dominate": set(top_two) == {"B1", "B2"},
+        "b1_b2_dominate": set(top_two) == set(VARIABLE_NAMES[:2]),
         "rank_of_b1": int(np.flatnonzero(order == 0)[0]) + 1,
         "rank_of_b2": int(np.flatnonzero(order == 1)[0]) + 1,
     }
@@ -346,84 +336,106 @@ def study_claims(names: Sequence[str], values: Any, ci: Any | None = None) -> di
     return out
 
 
-# ---- the command -----------------------------------------------------------------------------
+# ---- records and outputs ----------------------------------------------------------------------
 
 
-def _sample_count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected an integer base sample size N >= 2, got {text!r}"
-        ) from None
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"expected an integer N >= 2, got {value}")
-    return value
+def run_sensitivity(
+    function: str,
+    method: str,
+    n: int,
+    *,
+    preset: str | None = None,
+    sampling: str = "sobol",
+    seed: int = 0,
+    n_bootstrap: int = 100,
+    evaluator: Evaluator | None = None,
+    progress: bool = False,
+) -> tuple[Any, dict[str, Any]]:
+    """One sensitivity analysis and its JSON record: (result, record).
+
+    Args:
+        function: 'energy' (over a preset's box) or 'ishigami' (the estimators' self-check).
+        method: 'gradient' (exact-gradient statistics and DGSM) or 'sobol' (Saltelli/Jansen).
+        n: base sample size N >= 2.
+        preset: the energy's box (default 'paper'); must be None for 'ishigami'.
+        sampling: points of the gradient method, 'sobol' or 'uniform'.
+        seed: seed of the sample (the bootstrap of the gradient CIs uses seed + 1).
+        n_bootstrap: bootstrap resamples of the CIs.
+        evaluator: the energy's Evaluator (default :func:`~baxter_jax.studies.common.evaluator_for`).
+        progress: progress bar on stderr.
+    """
+    _check_choice(method, METHODS, "method")
+    _check_choice(function, FUNCTIONS, "function")
+    _check_choice(sampling, SAMPLINGS, "sampling")
+    if function == "ishigami" and preset is not None:
+        raise ValueError("--preset applies to --function energy only (ishigami is on [-pi, pi]^3)")
+    if function == "energy":
+        preset = preset or "paper"
+        _check_choice(preset, PRESETS, "preset")
+        evaluator = evaluator if evaluator is not None else _default_evaluator()
+    if n < 2:
+        raise ValueError(f"--samples must be an integer N >= 2, got {n}")
+    start = time.perf_counter()
+    if function == "energy" and method == "gradient":
+        result = energy_gradient_sensitivity(
+            preset, n, seed=seed, method=sampling, evaluator=evaluator, progress=progress
+        )
+    elif function == "energy":
+        result = energy_sobol(
+            preset, n, seed=seed, n_bootstrap=n_bootstrap, evaluator=evaluator, progress=progress
+        )
+    elif method == "gradient":
+        result = gradient_sensitivity(
+            ishigami,
+            ISHIGAMI_LOWER,
+            ISHIGAMI_UPPER,
+            n,
+            scalar=True,
+            names=ISHIGAMI_NAMES,
+            method=sampling,
+            seed=seed,
+            keep_samples=True,
+        )
+    else:
+        result = sobol_indices(
+            ishigami,
+            ISHIGAMI_LOWER,
+            ISHIGAMI_UPPER,
+            n,
+            names=ISHIGAMI_NAMES,
+            seed=seed,
+            n_bootstrap=n_bootstrap,
+        )
+    wall_s = time.perf_counter() - start
+    record = build_record(
+        function,
+        method,
+        result,
+        evaluator,
+        wall_s,
+        preset=preset,
+        seed=seed,
+        n_bootstrap=n_bootstrap,
+    )
+    return result, record
 
 
-def add_parser(subparsers, common: Callable[[argparse.ArgumentParser], None]):
-    """Register `baxter-jax sensitivity` on the CLI's subparsers; returns its parser."""
-    p = subparsers.add_parser(
-        "sensitivity",
-        help="global sensitivity of the energy: exact-gradient DGSM or Sobol' indices",
-        description=(
-            "Global sensitivity of the trajectory energy E over a preset's box of the 14 variables "
-            "B1..B7, C1..C7: exact-gradient statistics and DGSM (--method gradient, N gradient "
-            "evaluations) or first-order and total Sobol' indices with bootstrap CIs "
-            "(--method sobol, N (d + 2) evaluations). --function ishigami is a self-check."
-        ),
-    )
-    common(p)
-    p.add_argument("--method", choices=METHODS, required=True, help="gradient (DGSM) or sobol")
-    p.add_argument(
-        "--samples",
-        type=_sample_count,
-        required=True,
-        metavar="N",
-        help="base sample size N (a power of 2 recommended); Sobol' costs N (d + 2) evaluations",
-    )
-    p.add_argument(
-        "--preset",
-        choices=PRESETS,
-        default=None,
-        help="the box of the variables (default paper; energy only)",
-    )
-    p.add_argument(
-        "--function", choices=FUNCTIONS, default="energy", help="energy (default) or ishigami"
-    )
-    p.add_argument(
-        "--sampling",
-        choices=SAMPLINGS,
-        default="sobol",
-        help="points of --method gradient: scrambled Sobol' (default) or uniform (the study's)",
-    )
-    p.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default="rnea",
-        help="inverse dynamics of the energy: rnea (fast, default), mjx (the reference) or lagrange",
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed of the sample (default 0)")
-    p.add_argument(
-        "--n-bootstrap",
-        type=_sample_count,
-        default=100,
-        metavar="K",
-        help="bootstrap resamples of the 95 %% CIs (default 100)",
-    )
-    p.add_argument(
-        "--out", metavar="DIR", help="write results.json, results.csv, config.json, PNGs"
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    return p
-
-
-def build_record(args: argparse.Namespace, result, evaluator, wall_s: float) -> dict[str, Any]:
+def build_record(
+    function: str,
+    method: str,
+    result: Any,
+    evaluator: Evaluator | None,
+    wall_s: float,
+    *,
+    preset: str | None,
+    seed: int,
+    n_bootstrap: int,
+) -> dict[str, Any]:
     """The JSON object of a run: the result, CIs, rankings and (energy) the study's claims."""
-    energy = args.function == "energy"
+    energy = function == "energy"
     names = list(result.names)
-    if args.method == "sobol":
-        rec = {**result.to_dict(), "function": args.function, "method": "sobol"}
+    if method == "sobol":
+        rec = {**result.to_dict(), "function": function, "method": "sobol"}
         measures = {"first_order": result.first_order, "total": result.total}
         cis = {"first_order": result.first_order_ci, "total": result.total_ci}
         if not energy:
@@ -435,12 +447,12 @@ def build_record(args: argparse.Namespace, result, evaluator, wall_s: float) -> 
     else:
         rec = {
             **result.to_dict(),
-            "function": args.function,
+            "function": function,
             "method": "gradient",
             "estimator": "dgsm",
             "n_evaluations": int(result.n_samples),
         }
-        ci = gradient_confidence(result, n_bootstrap=args.n_bootstrap, seed=args.seed + 1)
+        ci = gradient_confidence(result, n_bootstrap=n_bootstrap, seed=seed + 1)
         rec["ci"] = ci
         measures = {"raw_mean_abs": result.raw.mean_abs}
         cis = {"raw_mean_abs": np.array(ci["raw_mean_abs_ci"])}
@@ -458,7 +470,7 @@ def build_record(args: argparse.Namespace, result, evaluator, wall_s: float) -> 
             rec["analytic"] = {"dgsm": ishigami_dgsm().tolist()}
     rec["rankings"] = {k: ranking(names, v) for k, v in measures.items()}
     if energy:
-        rec["preset"] = args.preset
+        rec["preset"] = preset
         rec["joints"] = list(params.JOINT_NAMES)
         rec["claims"] = {k: study_claims(names, v, cis[k]) for k, v in measures.items()}
         rec["evaluator"] = evaluator.settings()
@@ -509,18 +521,19 @@ def write_outputs(
     out_dir: str | Path, rec: dict[str, Any], result, config: dict[str, Any]
 ) -> list[Path]:
     """Write results.json, results.csv, config.json and the PNG plots into out_dir."""
-    from .sensitivity.plots import plot_gradient_sensitivity, plot_sobol
+    from baxter_jax.sensitivity.plots import plot_gradient_sensitivity, plot_sobol
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "results.json", out / "results.csv", out / "config.json"]
-    written[0].write_text(json.dumps(rec, indent=2) + "\n")
+    write_json_atomic(written[0], rec, indent=2)
     header, rows = _csv_rows(rec)
-    with written[1].open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        w.writerows(rows)
-    written[2].write_text(json.dumps(config, indent=2) + "\n")
+    buffer = io.StringIO()
+    w = csv.writer(buffer)
+    w.writerow(header)
+    w.writerows(rows)
+    write_text_atomic(written[1], buffer.getvalue())
+    write_json_atomic(written[2], config, indent=2)
     energy = rec["function"] == "energy"
     where = f"'{rec['preset']}' box" if energy else "Ishigami, [-pi, pi]^3"
     if rec["method"] == "sobol":
@@ -564,13 +577,6 @@ def write_outputs(
     return written
 
 
-def _label(name: str) -> str:
-    """'B1 (s0)' for the energy's variables, the name otherwise."""
-    if name in VARIABLE_NAMES:
-        return f"{name} ({params.JOINT_NAMES[(VARIABLE_NAMES.index(name)) % params.N_JOINTS]})"
-    return name
-
-
 def _pm(value: float, low: float, high: float) -> str:
     return f"{value:.4g} [{low:.4g}, {high:.4g}]"
 
@@ -585,7 +591,7 @@ _MEASURE_TITLES = {
 _GENERIC_TITLES = {**_MEASURE_TITLES, "raw_mean_abs": "mean |df/dx_i|"}
 
 
-def _summary(rec: dict[str, Any]) -> str:
+def format_summary(rec: dict[str, Any]) -> str:
     """The text summary: a table, the rankings with CIs and (energy) the study's claims."""
     energy = rec["function"] == "energy"
     titles = _MEASURE_TITLES if energy else _GENERIC_TITLES
@@ -617,12 +623,12 @@ def _summary(rec: dict[str, Any]) -> str:
         )
         for i, name in enumerate(names):
             lines.append(
-                f"{_label(name):<10}{rec['raw']['mean'][i]:>13.4g}{rec['raw']['std'][i]:>12.4g}"
+                f"{name:<10}{rec['raw']['mean'][i]:>13.4g}{rec['raw']['std'][i]:>12.4g}"
                 + "".join(f"{values[k][i]:>20.4g}" for k in values)
             )
     for key in values:
         order = np.argsort(-np.asarray(values[key]), kind="stable")
-        ranked = ", ".join(f"{_label(names[i])} {_pm(values[key][i], *cis[key][i])}" for i in order)
+        ranked = ", ".join(f"{names[i]} {_pm(values[key][i], *cis[key][i])}" for i in order)
         lines.append(f"ranking by {titles[key]}: {ranked}")
     if not energy and "max_abs_error" in rec:
         a = rec["analytic"]
@@ -662,77 +668,3 @@ def _summary(rec: dict[str, Any]) -> str:
                 + ")"
             )
     return "\n".join(lines)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run `baxter-jax sensitivity` (after the CLI has set up JAX's device and precision)."""
-    from .info import run_info
-
-    _check_choice(args.method, METHODS, "method")
-    _check_choice(args.function, FUNCTIONS, "function")
-    _check_choice(args.sampling, SAMPLINGS, "sampling")
-    if args.function == "ishigami" and args.preset is not None:
-        raise ValueError("--preset applies to --function energy only (ishigami is on [-pi, pi]^3)")
-    if args.function == "energy":
-        args.preset = args.preset or "paper"
-        _check_choice(args.preset, PRESETS, "preset")
-    if args.samples < 2:
-        raise ValueError(f"--samples must be an integer N >= 2, got {args.samples}")
-
-    evaluator = None
-    start = time.perf_counter()
-    if args.function == "energy":
-        evaluator = _default_evaluator(args.backend)
-        if args.method == "gradient":
-            result = energy_gradient_sensitivity(
-                args.preset,
-                args.samples,
-                seed=args.seed,
-                method=args.sampling,
-                evaluator=evaluator,
-                progress=True,
-            )
-        else:
-            result = energy_sobol(
-                args.preset,
-                args.samples,
-                seed=args.seed,
-                n_bootstrap=args.n_bootstrap,
-                evaluator=evaluator,
-                progress=True,
-            )
-    elif args.method == "gradient":
-        result = gradient_sensitivity(
-            ishigami,
-            ISHIGAMI_LOWER,
-            ISHIGAMI_UPPER,
-            args.samples,
-            scalar=True,
-            names=ISHIGAMI_NAMES,
-            method=args.sampling,
-            seed=args.seed,
-            keep_samples=True,
-        )
-    else:
-        result = sobol_indices(
-            ishigami,
-            ISHIGAMI_LOWER,
-            ISHIGAMI_UPPER,
-            args.samples,
-            names=ISHIGAMI_NAMES,
-            seed=args.seed,
-            n_bootstrap=args.n_bootstrap,
-        )
-    wall_s = time.perf_counter() - start
-    rec = build_record(args, result, evaluator, wall_s)
-    if args.out:
-        options = {k: v for k, v in vars(args).items() if k not in ("handler",) and not callable(v)}
-        config = {"options": options, "evaluator": rec.get("evaluator"), **run_info()}
-        write_outputs(args.out, rec, result, config)
-    if args.json:
-        print(json.dumps(rec))
-        return 0
-    print(_summary(rec))
-    if args.out:
-        print(f"results written to {args.out}")
-    return 0

@@ -9,6 +9,7 @@ Regenerate the asset with `baxter-jax model --write` (or `python -m baxter_jax.m
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import pathlib
 import sys
@@ -16,10 +17,17 @@ import sys
 import mujoco
 import numpy as np
 
-from . import params
-from .params import ArmParams
+from baxter_jax import params
+from baxter_jax.params import ArmParams
 
-ASSET_PATH = pathlib.Path(__file__).resolve().parent.parent / "assets" / "baxter_arm.xml"
+# The checked-in MJCF. A plain str, as mujoco.MjModel.from_xml_path wants; the wheel ships the
+# top-level assets/ folder as the package data of `baxter_jax.assets` (pyproject.toml), and an
+# editable install or a source checkout maps that package to assets/ itself.
+try:
+    ASSET_DIR = pathlib.Path(str(importlib.resources.files("baxter_jax.assets")))
+except ModuleNotFoundError:  # a source checkout on sys.path, not installed
+    ASSET_DIR = pathlib.Path(__file__).resolve().parents[2] / "assets"
+ASSET_PATH = str(ASSET_DIR / "baxter_arm.xml")
 END_EFFECTOR_SITE = "end_effector"
 SPRING_TENDON = "s1_spring"
 
@@ -124,7 +132,7 @@ def mj_model(arm: ArmParams | None = None) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(mjcf_xml(arm))
 
 
-def write_asset(path: pathlib.Path = ASSET_PATH) -> pathlib.Path:
+def write_asset(path: str | pathlib.Path = ASSET_PATH) -> pathlib.Path:
     """Write the default model's MJCF to `path` (the checked-in asset by default)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -22,11 +22,10 @@ float64 on, as ``calibrate-spring`` does.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
 import dataclasses
-import json
+import io
 import math
 import os
 import sys
@@ -36,6 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from baxter_jax.util.io import write_json_atomic, write_text_atomic
 
 DEFAULT_STEPS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 # The runner's multistart defaults (baxter_jax.optimize.DEFAULT_OPTIONS["multistart"]).
@@ -63,7 +64,14 @@ CSV_COLUMNS: tuple[str, ...] = (
     "wall_per_iteration_ms",
 )
 
-__all__ = ["DEFAULT_STEPS", "add_parser", "parse_steps", "plot_stepsize", "run", "stepsize_study"]
+__all__ = [
+    "DEFAULT_STEPS",
+    "format_table",
+    "parse_steps",
+    "plot_stepsize",
+    "stepsize_study",
+    "write_outputs",
+]
 
 
 def parse_steps(text: str) -> tuple[float, ...]:
@@ -102,8 +110,8 @@ def _setting(
     """One multistart run; its row (without the comparison to the exact run) and scaled x."""
     import jax
 
-    from .optim import base, multistart
-    from .optimize import evaluate_record
+    from baxter_jax.optim import base, multistart
+    from baxter_jax.studies.common import evaluate_record
 
     gradient = "exact" if step is None else "forward"
     config = dataclasses.replace(config, gradient=gradient, fd_step=step)
@@ -155,7 +163,7 @@ def _warm_up(problem: Any, config: Any, seed: int) -> float:
     """Compile both gradient modes' init and step (fd_step is traced: one compile serves all h)."""
     import jax
 
-    from .optim import multistart
+    from baxter_jax.optim import multistart
 
     t0 = time.perf_counter()
     for gradient, h in (("exact", None), ("forward", 1e-6)):
@@ -198,9 +206,9 @@ def stepsize_study(
     """
     import jax
 
-    from .optim import multistart
-    from .optimize import evaluator_for, evaluator_settings
-    from .problem import PRESETS, make_problem
+    from baxter_jax.optim import multistart
+    from baxter_jax.problem import PRESETS, make_problem
+    from baxter_jax.studies.common import evaluator_for
 
     if not jax.config.jax_enable_x64:
         raise ValueError(
@@ -263,7 +271,7 @@ def stepsize_study(
         "summary": summary,
         "text": _explain(rows, summary, problem.dim),
         "config": {**dataclasses.asdict(config), "gradient": "forward/exact", "fd_step": None},
-        "model": evaluator_settings(evaluator),
+        "model": evaluator.settings(),
         "compile_s": compile_s,
         "wall_s": time.perf_counter() - t_start,
     }
@@ -430,21 +438,18 @@ def plot_stepsize(rec: dict[str, Any], path: str | os.PathLike[str]) -> Path:
 def write_outputs(out_dir: str, rec: dict[str, Any], config: dict[str, Any]) -> None:
     """results.json, results.csv, config.json and stepsize.png in ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "results.json"), "w") as fh:
-        json.dump(rec, fh, indent=1)
-        fh.write("\n")
-    with open(os.path.join(out_dir, "results.csv"), "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(CSV_COLUMNS)
-        for row in rec["rows"]:
-            writer.writerow(["" if row[k] is None else row[k] for k in CSV_COLUMNS])
-    with open(os.path.join(out_dir, "config.json"), "w") as fh:
-        json.dump(config, fh, indent=1)
-        fh.write("\n")
+    write_json_atomic(os.path.join(out_dir, "results.json"), rec)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(CSV_COLUMNS)
+    for row in rec["rows"]:
+        writer.writerow(["" if row[k] is None else row[k] for k in CSV_COLUMNS])
+    write_text_atomic(os.path.join(out_dir, "results.csv"), buffer.getvalue())
+    write_json_atomic(os.path.join(out_dir, "config.json"), config)
     plot_stepsize(rec, os.path.join(out_dir, "stepsize.png"))
 
 
-def _table(rec: dict[str, Any]) -> str:
+def format_table(rec: dict[str, Any]) -> str:
     lines = [
         (
             f"{'step':>7}{'iters':>8}{'per lane':>9}{'evals':>9}{'FD evals':>9}{'grads':>7}"
@@ -458,116 +463,3 @@ def _table(rec: dict[str, Any]) -> str:
             f"{r['best_energy_J']:>13.6f}{r['relative_change_vs_exact']:>13.2e}{r['wall_s']:>9.1f}"
         )
     return "\n".join(lines)
-
-
-# ---- command line ------------------------------------------------------------------------------
-
-
-def _steps_arg(text: str) -> tuple[float, ...]:
-    try:
-        return parse_steps(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def add_parser(subparsers: Any, common: Any) -> argparse.ArgumentParser:
-    """Register `baxter-jax stepsize`."""
-    from .cli import _int_at_least, _model_options
-    from .optimize import _option
-    from .problem import PRESETS
-
-    p = subparsers.add_parser(
-        "stepsize",
-        help="finite-difference step-size study of the multistart solver (float64)",
-        description="Run the multistart local solver with forward-difference gradients at each "
-        "step h (fmincon's convention, same start points) and with exact autodiff gradients; "
-        "report iterations, evaluations, final energy and wall time per step. Always float64.",
-    )
-    common(p)
-    _model_options(p)
-    p.add_argument(
-        "--steps",
-        type=_steps_arg,
-        default=DEFAULT_STEPS,
-        metavar="H1,H2,...",
-        help="comma-separated steps in (0, 1) (default 1e-8,1e-7,...,1e-2)",
-    )
-    p.add_argument("--preset", choices=PRESETS, default="paper", help="the formulation")
-    p.add_argument("--seed", type=_int_at_least(0), default=0, help="PRNG seed (default 0)")
-    p.add_argument(
-        "--n-starts",
-        type=_int_at_least(1),
-        default=DEFAULT_N_STARTS,
-        metavar="N",
-        help=f"local searches (default {DEFAULT_N_STARTS})",
-    )
-    p.add_argument(
-        "--max-iterations",
-        type=_int_at_least(1),
-        default=DEFAULT_MAX_ITERATIONS,
-        metavar="K",
-        help=f"iterations per local search (default {DEFAULT_MAX_ITERATIONS})",
-    )
-    p.add_argument(
-        "--option",
-        type=_option,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override another multistart Config field (repeatable), e.g. n_sobol=64",
-    )
-    p.add_argument("--out", metavar="DIR", help="write results.json, results.csv, config.json, PNG")
-    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    return p
-
-
-def run(args: argparse.Namespace) -> int:
-    """`baxter-jax stepsize`: run the study, write the folder, print the table or JSON."""
-    import jax
-
-    from .cli import _arm
-    from .info import run_info
-    from .optimize import evaluator_for
-
-    if not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)  # the study is defined in float64
-    evaluator = evaluator_for(
-        backend=args.backend,
-        dtype="float64",
-        t_final_s=args.tf,
-        n_samples=args.samples,
-        spring_stiffness=_arm(args).spring_stiffness,
-        energy_measure=args.energy_measure,
-    )
-    rec = stepsize_study(
-        args.steps,
-        preset=args.preset,
-        seed=args.seed,
-        n_starts=args.n_starts,
-        max_iterations=args.max_iterations,
-        evaluator=evaluator,
-        options=dict(args.option),
-        progress=not args.no_progress,
-    )
-    if args.out:
-        options = {k: v for k, v in vars(args).items() if k != "handler" and not callable(v)}
-        write_outputs(
-            args.out,
-            rec,
-            {"options": options, "config": rec["config"], "model": rec["model"], **run_info()},
-        )
-    if args.json:
-        print(json.dumps({**rec, **run_info()}))
-        return 0
-    print(
-        f"step-size study, preset '{rec['preset']}', seed {rec['seed']}, "
-        f"{rec['config']['n_starts']} starts x {rec['config']['max_iterations']} iterations, "
-        f"{rec['model']['backend']} {rec['model']['dtype']}, {rec['wall_s']:.1f} s "
-        f"(compile {rec['compile_s']:.1f} s)"
-    )
-    print(_table(rec))
-    print(rec["text"])
-    if args.out:
-        print(f"results written to {args.out}")
-    return 0

@@ -24,9 +24,7 @@ a resumed run skips what it records as done. ``config.toml`` is the effective co
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import functools
 import json
 import os
 import sys
@@ -37,13 +35,14 @@ from typing import Any
 
 import numpy as np
 
-from . import params
-from .experiment import Experiment, TaskConfig, load, to_toml
-from .info import run_info
-from .progress import ProgressBar
-from .report import _feasible
+from baxter_jax import params
+from baxter_jax.pipeline.experiment import Experiment, to_toml
+from baxter_jax.studies.common import evaluate_record, evaluator_for, feasible
+from baxter_jax.util.info import run_info
+from baxter_jax.util.io import write_json_atomic, write_text_atomic
+from baxter_jax.util.progress import ProgressBar
 
-__all__ = ["STAGES", "add_parsers", "run_experiment"]
+__all__ = ["STAGES", "run_experiment"]
 
 STAGES = ("references", "optimize", "sensitivity", "stepsize", "export", "figures", "report")
 REFERENCES = {
@@ -52,20 +51,6 @@ REFERENCES = {
     "paper-gs": params.COEFFICIENT_SETS["paper-gs"],
 }
 METHOD_LABELS = {"ga": "GA", "cmaes": "CMA-ES", "multistart": "multistart"}
-
-
-@functools.cache
-def _evaluator(task: TaskConfig, backend: str, dtype: str, spring_stiffness: float):
-    """One Evaluator per setting, so a repeated or resumed run in one process reuses its compiles."""
-    from .energy import Evaluator, Task
-
-    return Evaluator(
-        Task(task.start_deg, task.end_deg, task.t_final_s, task.n_samples),
-        params.ArmParams().replace(spring_stiffness=spring_stiffness),
-        backend=backend,
-        dtype=dtype,
-        energy_measure=task.energy_measure,
-    )
 
 
 class _Run:
@@ -78,8 +63,16 @@ class _Run:
 
     def _evaluator(self, dtype: str, spring: float | None = None):
         task = self.experiment.task
-        k = task.spring_stiffness_N_m if spring is None else spring
-        return _evaluator(task, self.experiment.numerics.backend, dtype, k)
+        return evaluator_for(
+            backend=self.experiment.numerics.backend,
+            dtype=dtype,
+            t_final_s=task.t_final_s,
+            n_samples=task.n_samples,
+            spring_stiffness=task.spring_stiffness_N_m if spring is None else spring,
+            energy_measure=task.energy_measure,
+            start_deg=task.start_deg,
+            end_deg=task.end_deg,
+        )
 
     def log(self, text: str) -> None:
         if self.progress:
@@ -91,26 +84,10 @@ class _Run:
         )
 
     def save(self) -> None:
-        path = self.out / "results.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(_finite(self.results), indent=1) + "\n")
-        os.replace(tmp, path)
+        write_json_atomic(self.out / "results.json", self.results)
 
     def record(self, B, C, name: str, evaluator=None) -> dict[str, Any]:
-        from .optimize import evaluate_record
-
         return evaluate_record(evaluator or self.evaluator64, B, C, name)
-
-
-def _finite(obj: Any) -> Any:
-    """obj with NaN/inf floats as None, so results.json is strict JSON."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 # ---- stages --------------------------------------------------------------------------------------
@@ -124,7 +101,7 @@ def _references(run: _Run) -> None:
     folder = run.out / "references"
     folder.mkdir(exist_ok=True)
     for name, rec in refs.items():
-        (folder / f"{name}.json").write_text(json.dumps(rec, indent=1) + "\n")
+        write_json_atomic(folder / f"{name}.json", rec)
     run.results["references"] = refs
     run.log(
         "references: E_nominal = {:.4f} J, Table 5 GA {:.4f} J, GS {:.4f} J, no spring {:.4f} J "
@@ -139,7 +116,7 @@ def _pick_best(runs: list[dict[str, Any]], strict: bool) -> dict[str, Any]:
 
 
 def _optimize(run: _Run) -> None:
-    from .optimize import optimize
+    from baxter_jax.studies.optimization import optimize
 
     cfg = run.experiment.optimize
     units = [(p, m, s) for p in cfg.presets for m in cfg.methods for s in cfg.seeds]
@@ -175,7 +152,7 @@ def _optimize(run: _Run) -> None:
                 "objective_J": best["objective_J"],
                 "B": best["B"],
                 "C": best["C"],
-                "feasible_strict": _feasible(rec),
+                "feasible_strict": feasible(rec),
                 "evaluations": best["evaluations"],
                 "gradient_evaluations": best["gradient_evaluations"],
                 "wall_s": best["wall_s"],
@@ -228,7 +205,7 @@ def _optimize(run: _Run) -> None:
 
 
 def _sensitivity(run: _Run) -> None:
-    from . import sensitivity_cli as sc
+    from baxter_jax.studies import sensitivity as sc
 
     cfg = run.experiment.sensitivity
     done = run.results.setdefault("sensitivity", {})
@@ -237,33 +214,18 @@ def _sensitivity(run: _Run) -> None:
     for i, (preset, method) in enumerate(units):
         key = f"{preset}/{method}"
         if key not in done:
-            start = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message="coefficients outside the study's bounds")
-                if method == "gradient":
-                    result = sc.energy_gradient_sensitivity(
-                        preset,
-                        cfg.gradient_samples,
-                        seed=cfg.seed,
-                        method=cfg.sampling,
-                        evaluator=run.evaluator,
-                    )
-                else:
-                    result = sc.energy_sobol(
-                        preset,
-                        cfg.sobol_samples,
-                        seed=cfg.seed,
-                        n_bootstrap=cfg.n_bootstrap,
-                        evaluator=run.evaluator,
-                    )
-            args = argparse.Namespace(
-                function="energy",
-                method=method,
-                n_bootstrap=cfg.n_bootstrap,
-                seed=cfg.seed,
-                preset=preset,
-            )
-            rec = sc.build_record(args, result, run.evaluator, time.perf_counter() - start)
+                result, rec = sc.run_sensitivity(
+                    "energy",
+                    method,
+                    cfg.gradient_samples if method == "gradient" else cfg.sobol_samples,
+                    preset=preset,
+                    sampling=cfg.sampling,
+                    seed=cfg.seed,
+                    n_bootstrap=cfg.n_bootstrap,
+                    evaluator=run.evaluator,
+                )
             folder = run.out / "sensitivity" / preset / method
             sc.write_outputs(
                 folder, rec, result, {"sensitivity": dataclasses.asdict(cfg), **run_info()}
@@ -305,7 +267,7 @@ def _sensitivity(run: _Run) -> None:
 
 
 def _stepsize(run: _Run) -> None:
-    from . import stepsize as st
+    from baxter_jax.studies import stepsize as st
 
     cfg = run.experiment.stepsize
     done = run.results.setdefault("stepsize", {})
@@ -364,7 +326,7 @@ def _optima(run: _Run) -> dict[str, tuple[str, list[float], list[float]]]:
 
 
 def _export(run: _Run) -> None:
-    from .figures import export_trajectory
+    from baxter_jax.pipeline.figures import export_trajectory
 
     folder = run.out / "trajectories"
     folder.mkdir(exist_ok=True)
@@ -381,7 +343,7 @@ def _export(run: _Run) -> None:
 
 
 def _figures(run: _Run) -> None:
-    from . import figures
+    from baxter_jax.pipeline import figures
 
     plots = run.out / "plots"
     made: dict[str, str] = {}
@@ -437,7 +399,7 @@ def _figures(run: _Run) -> None:
 
 
 def _report(run: _Run) -> None:
-    from .report import write_report
+    from baxter_jax.pipeline.report import write_report
 
     path = write_report(run.results, run.out / "report.md")
     run.log(f"report: {path}")
@@ -507,7 +469,7 @@ def run_experiment(
             )
         results = {"config": config, "stages": {}, "parts": []}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(to_toml(experiment))
+    write_text_atomic(out / "config.toml", to_toml(experiment))
     results["parts"].append(run_info())
     results["provenance"] = results["parts"][0]
     run = _Run(experiment, out, results, progress)
@@ -535,88 +497,3 @@ def run_experiment(
         f"(all parts: {results['total_wall_s']:.1f} s); report: {out / 'report.md'}"
     )
     return results
-
-
-# ---- command line ----------------------------------------------------------------------------------
-
-
-def _setup_cache() -> None:
-    """JAX's persistent compilation cache: a rerun (or a resumed run) skips most compiling."""
-    import jax
-
-    cache = os.environ.get("BAXTER_JAX_CACHE", str(Path.home() / ".cache" / "baxter_jax" / "jax"))
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
-def _default_out(name: str) -> Path:
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    return Path("results") / f"{name}-{stamp}"
-
-
-def _common_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--out", metavar="DIR", help="results folder (new; default results/NAME-DATE)"
-    )
-    parser.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
-    parser.add_argument("--quick", action="store_true", help="the same pipeline on small budgets")
-    parser.add_argument("--quiet", action="store_true", help="no progress or stage summaries")
-
-
-def add_parsers(subparsers, common) -> None:
-    """Add `reproduce` and `run` to the `baxter-jax` subcommands."""
-    rep = subparsers.add_parser(
-        "reproduce",
-        help="the whole study end to end: evaluation, optimizers, sensitivity, step size, report",
-        description="Reproduce the study: nominal evaluation, GA, CMA-ES and multistart on the "
-        "paper, paper-t5 and strict presets (3 seeds), sensitivity, step-size study, exported "
-        "trajectories, plots and report.md (see experiments/reproduce.toml).",
-    )
-    common(rep)
-    _common_options(rep)
-    rep.set_defaults(handler=_run_command, config=None)
-    run = subparsers.add_parser(
-        "run",
-        help="run an experiment config (TOML, e.g. experiments/strict.toml)",
-        description="Run the experiment described by a TOML file (see experiments/).",
-    )
-    run.add_argument("config", metavar="FILE", help="experiment TOML file")
-    common(run)
-    _common_options(run)
-    run.set_defaults(handler=_run_command)
-
-
-def _run_command(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    _setup_cache()
-    experiment = Experiment() if args.config is None else load(args.config)
-    if args.quick:
-        experiment = experiment.quick()
-    if args.resume:
-        if args.out and Path(args.out).resolve() != Path(args.resume).resolve():
-            raise ValueError(f"--out {args.out} and --resume {args.resume} must be the same folder")
-        out, resume = Path(args.resume), True
-    else:
-        out, resume = Path(args.out) if args.out else _default_out(experiment.name), False
-    progress = not args.quiet
-    if progress:
-        d = jax.devices()
-        print(
-            f"{experiment.name}: results in {out} ({len(d)} x {d[0].device_kind}, {jax.default_backend()})",
-            file=sys.stderr,
-        )
-    try:
-        run_experiment(experiment, out, resume=resume, progress=progress)
-    except KeyboardInterrupt:
-        print(
-            f"\ninterrupted; finished work is kept. Continue with: baxter-jax "
-            f"{'reproduce' if args.config is None else 'run ' + args.config}"
-            f"{' --quick' if args.quick else ''} --resume {out}",
-            file=sys.stderr,
-        )
-        return 130
-    print(out / "report.md")
-    return 0

@@ -12,7 +12,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from . import params
+from baxter_jax import params
+from baxter_jax.studies.common import feasible
 
 __all__ = ["write_report"]
 
@@ -30,10 +31,6 @@ def _f(x: float | None, digits: int = 4) -> str:
 
 def _pct(new: float, old: float) -> float:
     return 100.0 * (1.0 - new / old)
-
-
-def _feasible(rec: dict[str, Any]) -> bool:
-    return bool(rec["torque_limit_ok"] and rec["velocity_limit_ok"] and rec["arrival_ok"])
 
 
 def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
@@ -91,7 +88,7 @@ def _references(results: dict[str, Any]) -> list[str]:
     nominal = refs["nominal"]["energy_J"]
     if not _study_task(results):
         rows = [
-            [name, _f(refs[name]["energy_J"]), "yes" if _feasible(refs[name]) else "no"]
+            [name, _f(refs[name]["energy_J"]), "yes" if feasible(refs[name]) else "no"]
             for name in ("nominal", "paper-ga", "paper-gs", "nominal-no-spring")
         ]
         return [
@@ -131,7 +128,7 @@ def _references(results: dict[str, Any]) -> list[str]:
     lines += [
         "Strict-feasible (torque, velocity, arrival): "
         + ", ".join(
-            f"{k} {'yes' if _feasible(refs[k]) else 'no'}"
+            f"{k} {'yes' if feasible(refs[k]) else 'no'}"
             for k in ("nominal", "paper-ga", "paper-gs")
         )
         + ".",

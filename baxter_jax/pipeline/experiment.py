@@ -28,9 +28,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from . import params
-from .dynamics import BACKENDS
-from .problem import PRESETS
+from baxter_jax import params
+from baxter_jax.energy import ENERGY_MEASURES, Task
+from baxter_jax.physics.dynamics import BACKENDS
+from baxter_jax.problem import PRESETS
+from baxter_jax.studies.optimization import METHODS as OPTIMIZERS
+from baxter_jax.studies.optimization import optimizer_config
+from baxter_jax.studies.stepsize import DEFAULT_STEPS
+
+METHODS = tuple(OPTIMIZERS)
 
 __all__ = [
     "Experiment",
@@ -44,9 +50,6 @@ __all__ = [
     "load",
     "to_toml",
 ]
-
-METHODS = ("ga", "cmaes", "multistart")
-STEPSIZE_STEPS = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 
 
 def _fail(where: str, message: str) -> ValueError:
@@ -82,19 +85,13 @@ def _numbers(where: str, values: Any, low: float | None = None, *, integer: bool
 
 
 @dataclasses.dataclass(frozen=True)
-class TaskConfig:
-    """The move: start/end angles (deg, 7 each), t_f (s), time samples, spring k (N/m), measure."""
+class TaskConfig(Task):
+    """The move (a :class:`~baxter_jax.energy.Task`) plus the spring k (N/m) and energy measure."""
 
-    start_deg: tuple[float, ...] = params.START_DEG
-    end_deg: tuple[float, ...] = params.END_DEG
-    t_final_s: float = params.T_FINAL_S
-    n_samples: int = params.N_SAMPLES
     spring_stiffness_N_m: float = params.SPRING_STIFFNESS_N_M
     energy_measure: str = "abs"
 
     def __post_init__(self) -> None:
-        from .energy import Task
-
         for name in ("start_deg", "end_deg"):
             values = _numbers(f"task.{name}", getattr(self, name))
             if len(values) != params.N_JOINTS:
@@ -106,12 +103,13 @@ class TaskConfig:
         )
         k = _number("task.spring_stiffness_N_m", self.spring_stiffness_N_m, 0.0)
         object.__setattr__(self, "spring_stiffness_N_m", k)
-        if self.energy_measure not in ("abs", "positive"):
+        if self.energy_measure not in ENERGY_MEASURES:
             raise _fail(
-                "task.energy_measure", f"expected 'abs' or 'positive', got {self.energy_measure!r}"
+                "task.energy_measure",
+                f"expected one of {list(ENERGY_MEASURES)}, got {self.energy_measure!r}",
             )
         try:
-            Task(self.start_deg, self.end_deg, self.t_final_s, self.n_samples)
+            super().__post_init__()
         except ValueError as err:
             raise _fail("task", str(err)) from None
 
@@ -149,8 +147,6 @@ class OptimizeConfig:
     multistart: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from .optimize import _optimizer_config
-
         object.__setattr__(self, "presets", _choices("optimize.presets", self.presets, PRESETS))
         object.__setattr__(
             self, "methods", _choices("optimize.methods", self.methods, METHODS, empty=False)
@@ -172,7 +168,7 @@ class OptimizeConfig:
             if not isinstance(options, Mapping):
                 raise _fail(f"optimize.{method}", f"expected a table of options, got {options!r}")
             try:
-                _optimizer_config(method, self.budget, dict(options))
+                optimizer_config(method, self.budget, dict(options))
             except (ValueError, TypeError) as err:
                 raise _fail(f"optimize.{method}", str(err)) from None
             object.__setattr__(self, method, dict(options))
@@ -221,7 +217,7 @@ class StepsizeConfig:
     """
 
     presets: tuple[str, ...] = PRESETS
-    steps: tuple[float, ...] = STEPSIZE_STEPS
+    steps: tuple[float, ...] = DEFAULT_STEPS
     n_starts: int = 16
     max_iterations: int = 200
     seed: int = 0

@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import brentq
 
-from . import params
-from .energy import Evaluator, Task
-from .params import ArmParams
+from baxter_jax import params
+from baxter_jax.energy import Evaluator, Task
+from baxter_jax.params import ArmParams
 
 
 def calibrate_spring_stiffness(

@@ -1,0 +1,1 @@
+"""The arm's physics: the MJCF model, S-curve trajectories, inverse-dynamics backends, time loop."""

@@ -1,0 +1,1 @@
+"""Experiment configs (TOML), the staged runner, report.md and figures."""

@@ -1,0 +1,1 @@
+"""Studies built on the machinery: optimization runs, sensitivity, step size, calibration, bench."""

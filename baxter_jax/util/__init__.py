@@ -1,0 +1,1 @@
+"""Infrastructure shared by every layer: provenance, progress bars, results files, sharding."""
