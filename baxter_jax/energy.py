@@ -1,4 +1,4 @@
-"""The cost: trajectory -> inverse dynamics -> power -> quadrature, plus the constraints of SPEC §4.
+"""The cost: trajectory -> inverse dynamics -> power -> quadrature, plus the constraints of docs/cost-and-constraints.md.
 
 `Evaluator` is built once (model, task, numerics) and offers two kinds of function:
 - pure JAX functions of coefficient arrays (`joint_states`, `torques`, `report`, `energy`), which
@@ -112,7 +112,7 @@ def default_chunk_size(backend: str = "rnea", gradient: bool = False, looped: bo
 
 
 def cpu_compiler_options(backend: str = "mjx") -> dict[str, str] | None:
-    """XLA options that make the MJX backend fast on XLA:CPU (SPEC §7), or None where not needed.
+    """XLA options that make the MJX backend fast on XLA:CPU (docs/numerics.md), or None where not needed.
 
     XLA:CPU's fusion pass makes MJX's small-matrix kinematics about 700x slower than without it
     (13 s vs 0.017 s per 1201-sample trajectory on 2 cores). The fused `rnea` backend is the opposite

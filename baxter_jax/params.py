@@ -6,7 +6,7 @@ Sources:
   [T5]  the study's Table 5 (optimal coefficients of GA and GlobalSearch).
   [E11] the study's Eqs. 11-15 (box bounds), Eqs. 17-18 (variable scaling).
   [URDF] Rethink Robotics' baxter_description URDF.
-  [SPEC] a modelling decision of this project (see SPEC.md §2-§4).
+  [DOC] a modelling decision of this project, explained in docs/ (model.md, cost-and-constraints.md).
 
 Angles in the study's tables are degrees; everything else is SI.
 """
@@ -20,9 +20,9 @@ import numpy as np
 
 JOINT_NAMES: tuple[str, ...] = ("s0", "s1", "e0", "e1", "w0", "w1", "w2")
 N_JOINTS = 7
-GRAVITY_M_S2 = 9.81  # [SPEC] along -z0 (DH base frame = world frame)
+GRAVITY_M_S2 = 9.81  # [DOC] along -z0 (DH base frame = world frame)
 
-# --- Standard DH table of the left arm, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) [SPEC §2].
+# --- Standard DH table of the left arm, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i) [DOC docs/model.md].
 DH_A_M = (0.069, 0.0, 0.069, 0.0, 0.010, 0.0, 0.0)
 DH_D_M = (0.27035, 0.0, 0.36435, 0.0, 0.37429, 0.0, 0.3945)
 DH_ALPHA_RAD = (
@@ -65,7 +65,7 @@ LINK_INERTIA_DIAG_KG_M2 = (
     (0.005142, 0.005455, 0.006109),
 )
 
-# --- S1 counterbalance spring [SPEC §2]: zero-free-length spring between a point a from the S1 axis on
+# --- S1 counterbalance spring [DOC docs/model.md]: zero-free-length spring between a point a from the S1 axis on
 # link 1 (-y1) and a point b along the upper arm on link 2 (+z2). Adds +k a b cos(q2) to the S1 torque.
 SPRING_A_M = 0.05
 SPRING_B_M = 0.30
@@ -87,12 +87,14 @@ JOINT_RANGE_DEG = (  # [T3]
     (-90.0, 115.0),
     (-170.0, 170.0),
 )
-ARRIVAL_TOLERANCE_DEG = 0.5  # [SPEC §4] every joint within 0.5 deg of its end point at t_f
+ARRIVAL_TOLERANCE_DEG = (
+    0.5  # [DOC docs/cost-and-constraints.md] every joint within 0.5 deg of its end point at t_f
+)
 
 # --- The study's task [T3]: theta_i(t) = A_i tanh(B_i t^C_i) + D_i (degrees), A = end - start, D = start.
 START_DEG = (-97.2070, -71.1694, -10.3052, 46.9775, -29.2676, 19.1382, -67.7417)
 END_DEG = (29.5312, -21.5338, 0.1099, 50.2954, 35.7935, 59.5459, -156.9287)
-T_FINAL_S = 12.0  # [SPEC §4] defaults
+T_FINAL_S = 12.0  # [DOC docs/cost-and-constraints.md] defaults
 N_SAMPLES = 1201
 
 # --- Coefficient sets.
@@ -103,7 +105,7 @@ PAPER_GA_C = (2.4, 4.0959, 3.5250, 2.9073, 4.1, 2.9273, 2.4)
 PAPER_GS_B = (0.009, 0.025, 0.009, 0.0091, 0.025, 0.009, 0.009)  # [T5]
 PAPER_GS_C = (2.4, 4.0999, 3.5228, 3.3691, 4.1, 3.0361, 2.4001)
 
-# --- Box bounds [E11] (Eqs. 11-15) and the rounded box that Table 5 suggests [SPEC §4].
+# --- Box bounds [E11] (Eqs. 11-15) and the rounded box that Table 5 suggests [DOC docs/presets.md].
 B_MIN = tuple(v * 1e-4 for v in (88, 89, 88.5, 89, 86.5, 89.3, 89))
 B_MAX = tuple(v * 1e-4 for v in (245, 261, 252, 248, 253, 260, 251))
 C_MIN = (2.35, 2.19, 2.36, 2.27, 2.18, 2.35, 2.29)
@@ -113,7 +115,7 @@ PAPER_T5_C_BOX = (2.4, 4.1)
 B_SCALE = 1e4  # [E11] Eqs. 17-18: the study optimizes B*1e4 and C*1e2
 C_SCALE = 1e2
 
-# --- What the study reports [SPEC §5]; compared side by side, never fitted (except E_nominal -> k).
+# --- What the study reports [DOC docs/study.md]; compared side by side, never fitted (except E_nominal -> k).
 STUDY_NOMINAL_ENERGY_J = 29.771
 STUDY_GS_ENERGY_J = 23.7268
 STUDY_GA_ENERGY_J = 23.7338
@@ -147,7 +149,7 @@ class ArmParams:
     spring_a: float = SPRING_A_M
     spring_b: float = SPRING_B_M
     gravity: float = GRAVITY_M_S2
-    damping: tuple[float, ...] = (0.0,) * N_JOINTS  # N m s/rad, off by default [SPEC §2]
+    damping: tuple[float, ...] = (0.0,) * N_JOINTS  # N m s/rad, off by default [DOC docs/model.md]
     armature: tuple[float, ...] = (0.0,) * N_JOINTS  # kg m^2, off by default
 
     def __post_init__(self) -> None:

@@ -2,10 +2,10 @@
 
 A formulation preset is a config (`Formulation`), not a code path:
 
-- ``paper``: the study's box of Eqs. 11-15 only (SPEC §4);
+- ``paper``: the study's box of Eqs. 11-15 only (docs/cost-and-constraints.md);
 - ``paper-t5``: the rounded box B in [0.009, 0.025], C in [2.4, 4.1] that Table 5 suggests;
 - ``strict``: the box of Eqs. 11-15 plus exact penalties for (a) torque saturation, (b) velocity
-  limits and (c) arrival within 0.5 deg at t_f (SPEC §4).
+  limits and (c) arrival within 0.5 deg at t_f (docs/cost-and-constraints.md).
 
 Strict penalties act on normalized violations, each zero exactly when its constraint holds:
 ``v_torque = sum_i max(0, max_t |tau_i| / tau_max_i - 1)``, ``v_velocity`` likewise with the

@@ -1,4 +1,4 @@
-"""Energies and gradients of every backend vs MJX float64 on random box points (SPEC §6 errors).
+"""Energies and gradients of every backend vs MJX float64 on random box points (docs/cost-and-constraints.md#tolerances errors).
 
     python benchmarks/compare_backends.py [N] [--out FILE.json]
 

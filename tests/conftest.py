@@ -8,7 +8,7 @@ jax.config.update("jax_enable_x64", True)
 
 
 def rel_err(x, ref) -> float:
-    """SPEC §6: ||x - ref||_inf / ||ref||_inf."""
+    """docs/cost-and-constraints.md#tolerances: ||x - ref||_inf / ||ref||_inf."""
     x, ref = np.asarray(x), np.asarray(ref)
     if np.array_equal(x, ref):
         return 0.0  # also covers two zero vectors, where the ratio is 0/0

@@ -12,7 +12,9 @@ def test_calibration_finds_the_stored_stiffness():
     assert result["energy_at_k_reevaluated_J"] == pytest.approx(
         params.STUDY_NOMINAL_ENERGY_J, rel=1e-12
     )
-    assert result["energy_at_k0_J"] == pytest.approx(41.684, abs=1e-3)  # SPEC §2: "41.7 J at k = 0"
+    assert result["energy_at_k0_J"] == pytest.approx(
+        41.684, abs=1e-3
+    )  # docs/model.md: "41.7 J at k = 0"
     assert len(result["roots_N_m"]) == 2 and result["roots_N_m"][1] == pytest.approx(
         7.3e3, rel=0.01
     )

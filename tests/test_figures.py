@@ -55,7 +55,7 @@ def exported(ev_1201, tmp_path_factory):
 
 
 def _s_curve_deg(B, C, t):
-    """SPEC §3 by hand: theta(t) = A tanh(B t^C) + D and its time derivative, (T, 7) in deg."""
+    """docs/trajectories.md by hand: theta(t) = A tanh(B t^C) + D and its time derivative, (T, 7) in deg."""
     A = np.subtract(params.END_DEG, params.START_DEG)
     tc = t[:, None] ** C
     theta = A * np.tanh(B * tc) + np.array(params.START_DEG)

@@ -27,7 +27,9 @@ from baxter_jax.problem import (
 TASK = Task(n_samples=121)  # exactness is claimed path against path on the same grid
 FAST = "rnea" if "rnea" in BACKENDS else "mjx"  # for checks that do not depend on the backend
 NOMINAL = np.concatenate(params.COEFFICIENT_SETS["nominal"])
-CORNER = np.concatenate([params.B_MIN, params.C_MIN])  # ends short at t_f (SPEC §4)
+CORNER = np.concatenate(
+    [params.B_MIN, params.C_MIN]
+)  # ends short at t_f (docs/cost-and-constraints.md)
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +114,7 @@ def test_strict_penalty_zero_when_feasible_positive_at_the_corner(mjx_ev):
     assert bool(report.arrival_ok[0]) and not bool(report.arrival_ok[1])
     assert v["torque"][0] == v["velocity"][0] == v["arrival"][0] == 0.0
     assert np.asarray(penalty(report))[0] == 0.0
-    # SPEC §4: at (B_min, C_min) S1 ends 1.6 deg short, W0 2.6, W2 0.9, S0 0.6
+    # docs/cost-and-constraints.md: at (B_min, C_min) S1 ends 1.6 deg short, W0 2.6, W2 0.9, S0 0.6
     np.testing.assert_allclose(
         report.arrival_error_deg[1][[1, 4, 6, 0]], [1.6, 2.6, 0.9, 0.6], atol=0.06
     )
@@ -158,7 +160,9 @@ def test_value_and_grad_equals_energy_and_grad_and_central_differences(fast_ev, 
     e, gb, gc = fast_ev.energy_and_grad(x[:, :7], x[:, 7:])
     np.testing.assert_allclose(f, e, rtol=1e-12)
     exact = np.concatenate([gb, gc], axis=1)
-    assert max(rel_err(g[i], exact[i]) for i in range(3)) < 1e-10  # SPEC §6, per point
+    assert (
+        max(rel_err(g[i], exact[i]) for i in range(3)) < 1e-10
+    )  # docs/cost-and-constraints.md#tolerances, per point
     # central differences of the host-side energies, step 1e-4 in the scaled variables
     h = 1e-4 / problem.scale
     plus = x[:, None, :] + np.eye(14) * h

@@ -12,7 +12,7 @@ They all start together (one module fixture) and are compared here:
   XLA:CPU rounds differently for different row counts (one device, float32: chunks of 8 vs 32
   rows differ by 1.2e-6 in dE/dC), so the reference must match the rows per device, not the
   chunk. With that, the sharded numbers equal the single-device ones to the last bit; the
-  tolerances asserted are SPEC-style relative errors.
+  tolerances asserted are relative errors as docs/cost-and-constraints.md#tolerances defines them.
 """
 
 from __future__ import annotations

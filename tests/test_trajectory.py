@@ -61,7 +61,7 @@ def test_any_leading_batch_shape():
 
 
 def test_box_corner_ends_short_as_spec_states():
-    """SPEC §4: B, C at their lower bounds end short at 12 s: S1 1.6, W0 2.6, W2 0.9, S0 0.6 deg."""
+    """docs/cost-and-constraints.md: B, C at their lower bounds end short at 12 s: S1 1.6, W0 2.6, W2 0.9, S0 0.6 deg."""
     err = np.asarray(
         arrival_error_deg(jnp.asarray(params.B_MIN), jnp.asarray(params.C_MIN), 12.0, START, END)
     )

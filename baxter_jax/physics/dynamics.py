@@ -1,8 +1,8 @@
 """Inverse dynamics backends: tau(q, qd, qdd) for (..., 7) arrays.
 
-- `mjx`: MuJoCo MJX `inverse` (`qfrc_inverse`) on the generated MJCF, the reference (SPEC §4).
+- `mjx`: MuJoCo MJX `inverse` (`qfrc_inverse`) on the generated MJCF, the reference (docs/cost-and-constraints.md).
 - `rnea`: a fused recursive Newton-Euler on the same compiled model (`rnea.py`), the fast path.
-- `lagrange`: the study's own route (Eqs. 1-8, SPEC §2): D(q) from the link Jacobians, Coriolis and
+- `lagrange`: the study's own route (Eqs. 1-8, docs/model.md): D(q) from the link Jacobians, Coriolis and
   centrifugal terms and phi = dP/dq by JAX autodiff of K and P, built straight from the DH table and
   the inertial parameters of `ArmParams`, never from the MJCF. It is the independent check of `mjx`.
 
@@ -49,7 +49,9 @@ def _cast_floats(tree, dtype):
 def mjx_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
     """MJX inverse dynamics of the arm: qfrc_inverse for (..., 7) states."""
     mx = _cast_floats(mjx.put_model(mj_model(arm)), dtype)
-    d0 = _cast_floats(mjx.make_data(mx), dtype)  # make_data, not put_data: see SPEC §7 on x64 ints
+    d0 = _cast_floats(
+        mjx.make_data(mx), dtype
+    )  # make_data, not put_data: see docs/numerics.md on x64 ints
 
     def torque(q: Array, qd: Array, qdd: Array) -> Array:
         d = d0.replace(qpos=q, qvel=qd, qacc=qdd)

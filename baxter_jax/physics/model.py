@@ -1,6 +1,6 @@
 """The MJCF model of the arm: generated from `params.ArmParams`, checked in as assets/baxter_arm.xml.
 
-Body i's frame is DH frame i (SPEC §2); joint i turns about z_{i-1}, which is the line through
+Body i's frame is DH frame i (docs/model.md); joint i turns about z_{i-1}, which is the line through
 (-a_i, 0, 0) along (0, sin alpha_i, cos alpha_i) in frame i. Inertials are explicit (the visual capsules
 are massless), contacts and every constraint are disabled, so `qfrc_inverse` holds no constraint force.
 
@@ -24,10 +24,10 @@ from baxter_jax.params import ArmParams
 # top-level assets/ folder as the package data of `baxter_jax.assets` (pyproject.toml), and an
 # editable install or a source checkout maps that package to assets/ itself.
 try:
-    ASSET_DIR = pathlib.Path(str(importlib.resources.files("baxter_jax.assets")))
+    ASSET_PATH = str(importlib.resources.files("baxter_jax.assets").joinpath("baxter_arm.xml"))
 except ModuleNotFoundError:  # a source checkout on sys.path, not installed
-    ASSET_DIR = pathlib.Path(__file__).resolve().parents[2] / "assets"
-ASSET_PATH = str(ASSET_DIR / "baxter_arm.xml")
+    ASSET_PATH = str(pathlib.Path(__file__).resolve().parents[2] / "assets" / "baxter_arm.xml")
+ASSET_DIR = pathlib.Path(ASSET_PATH).parent
 END_EFFECTOR_SITE = "end_effector"
 SPRING_TENDON = "s1_spring"
 

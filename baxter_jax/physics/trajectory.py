@@ -1,4 +1,4 @@
-"""S-curve joint trajectories theta(t) = A tanh(B t^C) + D (SPEC §3) and their analytic derivatives.
+"""S-curve joint trajectories theta(t) = A tanh(B t^C) + D (docs/trajectories.md) and their analytic derivatives.
 
 The study's angles are degrees; these functions return radians. Every function broadcasts over any
 leading batch shape of B and C (..., 7). Powers of t are written so that their derivatives with

@@ -2,8 +2,8 @@
 
 :func:`write_report` turns the data of ``results.json`` (written by
 :func:`baxter_jax.reproduce.run_experiment`) into Markdown tables; the study's figures come from
-:mod:`baxter_jax.params` (SPEC §5), ours from the results. Sections whose stage did not run are
-left out. The explanations name the cause of each difference (SPEC §2, §4, §5).
+:mod:`baxter_jax.params` (docs/study.md), ours from the results. Sections whose stage did not run are
+left out. The explanations name the cause of each difference (docs/model.md, docs/cost-and-constraints.md, docs/study.md).
 """
 
 from __future__ import annotations
@@ -135,7 +135,7 @@ def _references(results: dict[str, Any]) -> list[str]:
         "",
         (
             "Why ours differ: the spring stiffness is not published, so it is calibrated to make the "
-            "nominal energy equal the study's 29.771 J (SPEC §2) — the nominal row agrees by "
+            "nominal energy equal the study's 29.771 J (docs/model.md) — the nominal row agrees by "
             "construction. The study's Table 5 coefficients save only "
             f"{_pct(refs['paper-ga']['energy_J'], nominal):.1f} % in our model instead of 20.3 %: the "
             "study's spring model and link COMs are unpublished, and the energy depends on them "
@@ -233,7 +233,7 @@ def _optimize(results: dict[str, Any]) -> list[str]:
             (
                 "The `paper` optimum is not strict-feasible: the box alone lets B and C sit at their "
                 "lower bounds, where joints end short of their targets at t_f (the box-corner "
-                f"loophole of SPEC §4; here {params.JOINT_NAMES[worst].upper()} misses by "
+                f"loophole of docs/cost-and-constraints.md; here {params.JOINT_NAMES[worst].upper()} misses by "
                 f"{arrival[worst]:.2f} deg), which saves energy by not finishing the move. "
                 "`strict` closes it."
             ),
@@ -291,7 +291,7 @@ def _optimize(results: dict[str, Any]) -> list[str]:
     lines += [
         (
             "The study's GA reported 20 400 evaluations although 200 x 140 = 28 000: it stopped at "
-            "about generation 102 (SPEC §5). Ours runs the full 140 generations (plus the initial "
+            "about generation 102 (docs/study.md). Ours runs the full 140 generations (plus the initial "
             "population) unless its stall test fires. Wall times include compilation."
         ),
         "",

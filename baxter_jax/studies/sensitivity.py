@@ -1,15 +1,15 @@
 """Sensitivity of the trajectory energy over a preset's box, and the `baxter-jax sensitivity` command.
 
-The 14 variables are x = (B_1..B_7, C_1..C_7) of the S-curves (SPEC §3), uniform on the box of a
+The 14 variables are x = (B_1..B_7, C_1..C_7) of the S-curves (docs/trajectories.md), uniform on the box of a
 formulation preset (`params.box_bounds`); the output is the energy E (J) of the default task.
 
 - :func:`energy_gradient_sensitivity`: exact dE/dx (reverse mode, `Evaluator.energy_and_grad`) at N
   points; per-variable statistics on the raw variables and on the study's scaled ones
   (u = B * 1e4, C * 1e2, Eqs. 17-18), the DGSM and its bound on the total Sobol' index.
 - :func:`energy_sobol`: first-order and total Sobol' indices of E from the Saltelli design
-  (N (d + 2) batched `Evaluator.evaluate` calls), with the constraints of SPEC §4 (torque, velocity,
+  (N (d + 2) batched `Evaluator.evaluate` calls), with the constraints of docs/cost-and-constraints.md (torque, velocity,
   arrival) reported beside them as the fraction of sampled points that satisfy each.
-- :func:`study_claims`: whether the study's sensitivity claims (SPEC §5: dE/dB dominates dE/dC;
+- :func:`study_claims`: whether the study's sensitivity claims (docs/study.md: dE/dB dominates dE/dC;
   B1 and B2, i.e. S0 and S1, dominate) hold for a per-variable measure, computed from the numbers.
 
 `--function ishigami` runs the same command path on the Ishigami function (a = 7, b = 0.1) and
@@ -307,7 +307,7 @@ def ranking(names: Sequence[str], values: Any) -> list[str]:
 def study_claims(names: Sequence[str], values: Any, ci: Any | None = None) -> dict[str, Any]:
     """Whether the study's sensitivity claims hold for one per-variable measure (14 values).
 
-    Claims (SPEC §5): (1) dE/dB dominates dE/dC: the B's carry more than half of the measure
+    Claims (docs/study.md): (1) dE/dB dominates dE/dC: the B's carry more than half of the measure
     (negative estimates, possible for first-order Sobol' indices, count as 0); also reported:
     whether every B exceeds every C. (2) B1 and B2 (S0, S1) dominate: they are the top two of all
     14. With `ci` ((14, 2) as (low, high)) it also says whether the top two are separated from the
@@ -652,7 +652,7 @@ def format_summary(rec: dict[str, Any]) -> str:
                 f"{c['energy_J']['min']:.3f} to {c['energy_J']['max']:.3f} J"
             )
         lines.append(
-            "the study's claims (SPEC §5: dE/dB dominates dE/dC; B1, B2 (s0, s1) dominate), "
+            "the study's claims (docs/study.md: dE/dB dominates dE/dC; B1, B2 (s0, s1) dominate), "
             "by measure:"
         )
         yes = lambda flag: "holds" if flag else "does NOT hold"

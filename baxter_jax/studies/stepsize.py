@@ -3,7 +3,7 @@
 :func:`stepsize_study` runs the multistart local solver (:mod:`baxter_jax.optim.multistart`:
 GlobalSearch-style screening, then projected-BFGS local searches) from the SAME trial and start
 points (same seed) once per finite-difference step ``h`` with forward differences (fmincon's
-convention ``delta_i = h * max(|z_i|, 1)`` on the scaled variables, SPEC §5) and once with exact
+convention ``delta_i = h * max(|z_i|, 1)`` on the scaled variables, docs/study.md) and once with exact
 autodiff gradients, and reports per setting:
 
 - iterations: total over the local searches, mean per lane, and the longest lane;

@@ -15,7 +15,7 @@ import numpy as np
 from baxter_jax.optim import BoxProblem
 
 D = 14
-# The study's box (SPEC.md section 3, Eqs. 11-15) and its variable scaling B*1e4, C*1e2.
+# The study's box (docs/trajectories.md, Eqs. 11-15) and its variable scaling B*1e4, C*1e2.
 B_MIN = np.array([88, 89, 88.5, 89, 86.5, 89.3, 89]) * 1e-4
 B_MAX = np.array([245, 261, 252, 248, 253, 260, 251]) * 1e-4
 C_MIN = np.array([2.35, 2.19, 2.36, 2.27, 2.18, 2.35, 2.29])
