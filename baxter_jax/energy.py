@@ -135,8 +135,8 @@ class Evaluator:
     (None: `default_chunk_size` of the device); grad_mode: 'reverse' (jax.grad) or 'forward'
     (jax.jacfwd over the 14 coefficients: no stored residuals, more arithmetic);
     devices: the devices that share every chunk's candidates (default: all of ``jax.devices()``;
-    with several, each chunk is split over a "batch" mesh, see :mod:`baxter_jax.sharding`);
-    time_block: samples per iteration of the time loop of `report` (:mod:`baxter_jax.timeloop`;
+    with several, each chunk is split over a "batch" mesh, see :mod:`baxter_jax.util.sharding`);
+    time_block: samples per iteration of the time loop of `report` (:mod:`baxter_jax.physics.timeloop`;
     None: `default_time_block`; >= n_samples: one vectorized pass over all samples);
     grad_time_block: the same for the differentiated report (`energy_and_grad`, the optimizers'
     gradients; None: all samples, the vectorized pass, which is the faster one to differentiate).

@@ -1,4 +1,4 @@
-"""The finite-difference step-size study and `baxter-jax stepsize` (baxter_jax/stepsize.py)."""
+"""The finite-difference step-size study and `baxter-jax stepsize` (baxter_jax/studies/stepsize.py)."""
 
 import json
 

@@ -4,7 +4,7 @@ Body i's frame is DH frame i (docs/model.md); joint i turns about z_{i-1}, which
 (-a_i, 0, 0) along (0, sin alpha_i, cos alpha_i) in frame i. Inertials are explicit (the visual capsules
 are massless), contacts and every constraint are disabled, so `qfrc_inverse` holds no constraint force.
 
-Regenerate the asset with `baxter-jax model --write` (or `python -m baxter_jax.model`).
+Regenerate the asset with `baxter-jax model --write` (or `python -m baxter_jax.physics.model`).
 """
 
 from __future__ import annotations

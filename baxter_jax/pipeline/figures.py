@@ -41,7 +41,7 @@ __all__ = [
 
 DPI = 120
 JOINT_LABELS = tuple(name.upper() for name in params.JOINT_NAMES)  # the study's S0 ... W2
-# The history.csv columns (baxter_jax.optimize) that plot_convergence reads.
+# The history.csv columns (baxter_jax.studies.optimization) that plot_convergence reads.
 CONVERGENCE_COLUMNS = ("best_energy_J", "evaluations", "gradient_evaluations", "wall_s")
 _RATE_TOLERANCE = 1e-9  # relative: t_f * rate_hz must be this close to an integer
 
@@ -405,7 +405,7 @@ def plot_convergence(
 ) -> Path:
     """Figs. 4, 9, 15 analogue: best objective (J) vs evaluations and vs wall time (s).
 
-    histories: {label: path of a history.csv written by ``baxter_jax.optimize.optimize``}; one
+    histories: {label: path of a history.csv written by ``baxter_jax.studies.optimization.optimize``}; one
     line per run. Evaluations count a gradient as one (the runner's budget). reference_lines:
     {label: energy in J} drawn as horizontal lines (e.g. nominal, the study's GA optimum).
     Under the strict preset the objective is the penalized energy. With reference lines the

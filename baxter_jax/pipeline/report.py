@@ -1,7 +1,7 @@
 """`report.md` of a results folder: the study's numbers beside ours, every one read from the results.
 
 :func:`write_report` turns the data of ``results.json`` (written by
-:func:`baxter_jax.reproduce.run_experiment`) into Markdown tables; the study's figures come from
+:func:`baxter_jax.pipeline.runner.run_experiment`) into Markdown tables; the study's figures come from
 :mod:`baxter_jax.params` (docs/study.md), ours from the results. Sections whose stage did not run are
 left out. The explanations name the cause of each difference (docs/model.md, docs/cost-and-constraints.md, docs/study.md).
 """

@@ -1,11 +1,11 @@
 """The experiment runner: `baxter-jax reproduce` (the study end to end) and `baxter-jax run FILE`.
 
-:func:`run_experiment` runs the stages of an :class:`~baxter_jax.experiment.Experiment` into one
+:func:`run_experiment` runs the stages of an :class:`~baxter_jax.pipeline.experiment.Experiment` into one
 results folder and can be interrupted and resumed (``--resume DIR``) without losing finished work:
 
 1. ``references``: the nominal trajectory, the study's Table 5 optima and the nominal without the
    spring, evaluated in float64 (``references/*.json``);
-2. ``optimize``: every preset x method x seed through :func:`baxter_jax.optimize.optimize`, one
+2. ``optimize``: every preset x method x seed through :func:`baxter_jax.studies.optimization.optimize`, one
    folder each (``optimize/<preset>/<method>/seed<k>/``: config, history CSV, best point,
    checkpoint; an interrupted run resumes from its checkpoint); every optimum is re-evaluated in
    float64;

@@ -39,7 +39,7 @@ import numpy as np
 from baxter_jax.util.io import write_json_atomic, write_text_atomic
 
 DEFAULT_STEPS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
-# The runner's multistart defaults (baxter_jax.optimize.DEFAULT_OPTIONS["multistart"]).
+# The runner's multistart defaults (baxter_jax.studies.optimization.DEFAULT_OPTIONS["multistart"]).
 DEFAULT_N_STARTS = 32
 DEFAULT_MAX_ITERATIONS = 200
 CSV_COLUMNS: tuple[str, ...] = (
