@@ -300,3 +300,16 @@ def test_bad_api_input_is_a_value_error(ev121):
         energy_sobol("paper", 1, seed=0, evaluator=ev121)
     with pytest.raises(ValueError, match=">= 2"):
         energy_gradient_sensitivity("paper", 1, seed=0, evaluator=ev121)
+
+
+def test_out_folder_with_results_is_refused_before_any_work(tmp_path, capsys):
+    """A folder that already holds files (another run's results) is never written into."""
+    (tmp_path / "results.json").write_text('{"config": {}}')
+    args = ["sensitivity", "--function", "ishigami", "--method", "sobol", "--samples", "4"]
+    assert main([*args, "--out", str(tmp_path)]) == 2
+    assert "already holds files" in capsys.readouterr().err
+    assert (tmp_path / "results.json").read_text() == '{"config": {}}'
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert main([*args, "--out", str(blocker / "sub")]) == 2
+    assert "cannot be written" in capsys.readouterr().err

@@ -19,6 +19,7 @@ from baxter_jax.studies.sensitivity import (
     write_outputs,
 )
 from baxter_jax.util.info import run_info
+from baxter_jax.util.io import new_results_dir
 
 
 def _sample_count(text: str) -> int:
@@ -93,6 +94,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run `baxter-jax sensitivity` (after the CLI has set up JAX's device and precision)."""
+    if args.out:
+        new_results_dir(args.out)  # refused before any work, never overwritten
     evaluator = None
     if args.function == "energy":
         args.preset = args.preset or "paper"  # the default box, recorded in config.json

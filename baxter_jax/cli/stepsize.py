@@ -25,6 +25,7 @@ from baxter_jax.studies.stepsize import (
     write_outputs,
 )
 from baxter_jax.util.info import run_info
+from baxter_jax.util.io import new_results_dir
 
 
 def _steps_arg(text: str) -> tuple[float, ...]:
@@ -89,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)  # the study is defined in float64
+    if args.out:
+        new_results_dir(args.out)  # refused before any work, never overwritten
     evaluator = evaluator_from_args(args, dtype="float64")
     rec = stepsize_study(
         args.steps,

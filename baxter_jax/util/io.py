@@ -36,3 +36,24 @@ def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, indent: int = 1
     """Write ``obj`` as strict JSON (non-finite floats become null), atomically."""
     text = json.dumps(finite_or_none(obj), indent=indent, allow_nan=False)
     return write_text_atomic(path, text + "\n")
+
+
+def new_results_dir(path: str | os.PathLike[str]) -> Path:
+    """Create a results folder that holds nothing yet, before any work is done.
+
+    Raises ``ValueError`` naming the folder when it already holds files (results are never
+    silently overwritten; resumable commands have their own ``--resume``) or cannot be created.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"--out {path} is a file, not a folder")
+    if path.is_dir() and any(path.iterdir()):
+        raise ValueError(f"--out {path} already holds files; choose a new folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"--out {path} cannot be written: {err.strerror or err}") from None
+    return path
