@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import warnings
 from typing import Any
 
 import numpy as np
 
 from baxter_jax import params
+from baxter_jax.util.io import finite_or_none
 from baxter_jax.cli.common import (
     add_device_options,
     add_model_options,
@@ -62,9 +64,12 @@ def run(args: argparse.Namespace) -> int:
         r = ev.evaluate(B, C)
     out = {**evaluate_record(ev, B, C, name, report=r), **run_info()}
     violations = out["bounds_violations"]
+    # A non-finite result (e.g. C so large that t^C overflows float32) is no number to report.
+    out["finite"] = bool(np.all(np.isfinite(out["energy_per_joint_J"] + out["peak_abs_torque_Nm"])))
+    status = 0 if out["finite"] else 1
     if args.json:
-        print(json.dumps(out))
-        return 0
+        print(json.dumps(finite_or_none(out), allow_nan=False))
+        return status
     print(
         f"Baxter left arm, coefficients '{name}', {ev.backend} backend, {ev.dtype}, "
         f"t_f = {ev.task.t_final_s:g} s, {ev.task.n_samples} samples, "
@@ -84,6 +89,9 @@ def run(args: argparse.Namespace) -> int:
             f"{r.arrival_error_deg[j]:>9.4f}"
         )
     ok = lambda flag: "ok" if flag else "VIOLATED"
+    if not out["finite"]:
+        print(f"error: the result is not finite (NaN or inf) in {ev.dtype}; try --x64", file=sys.stderr)
+        return status
     print(f"total energy: {out['energy_J']:.6f} J")
     print(
         f"torque limits {ok(out['torque_limit_ok'])}, velocity limits {ok(out['velocity_limit_ok'])}, "
