@@ -11,13 +11,13 @@ from typing import Any
 import numpy as np
 
 from baxter_jax import params
-from baxter_jax.util.io import finite_or_none
 from baxter_jax.cli.common import (
     add_device_options,
     add_model_options,
     seven_floats,
     spring_stiffness,
 )
+from baxter_jax.util.io import finite_or_none
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -90,7 +90,10 @@ def run(args: argparse.Namespace) -> int:
         )
     ok = lambda flag: "ok" if flag else "VIOLATED"
     if not out["finite"]:
-        print(f"error: the result is not finite (NaN or inf) in {ev.dtype}; try --x64", file=sys.stderr)
+        print(
+            f"error: the result is not finite (NaN or inf) in {ev.dtype}; try --x64",
+            file=sys.stderr,
+        )
         return status
     print(f"total energy: {out['energy_J']:.6f} J")
     print(
