@@ -1,9 +1,10 @@
 """The one optimizer interface: box problems, pytree states, results, checkpoints and the driver.
 
-Every optimizer module (:mod:`.ga`, :mod:`.cmaes`, :mod:`.multistart`) has the same shape:
+Every optimizer module (:mod:`.ga`, :mod:`.cmaes`, :mod:`.multistart`) is an :class:`Optimizer`:
 
+* ``name``: its name in checkpoints and records ("ga", "cmaes", "multistart");
 * ``Config``: frozen dataclass of hyperparameters, validated on construction
-  (``Config.from_dict`` rejects unknown keys, for TOML files);
+  (``Config.from_dict`` rejects unknown keys and maps old option names, see :class:`ConfigBase`);
 * ``init(key, problem, config) -> State``: not necessarily jit-able (it may use host-side
   quasi-random numbers), evaluates the initial population / trial points;
 * ``step(state, problem, config) -> State``: one generation or a fixed block of iterations,
@@ -12,15 +13,27 @@ Every optimizer module (:mod:`.ga`, :mod:`.cmaes`, :mod:`.multistart`) has the s
   a stopped state is returned unchanged; ``step`` may itself be called inside ``jax.jit``;
 * ``result(state, problem, config) -> Result``: host-side summary in the ORIGINAL variables;
 * ``metrics(state) -> dict``: jitted history fields (best_f, mean_f, n_fev, n_gev, stopped);
-* ``make(problem, config) -> Optimizer``: the same functions with the problem and config bound,
-  which is what :func:`run` drives.
+* ``make(problem, config) -> Bound``: the same functions with the problem and config bound.
+
+The population methods (GA, CMA-ES) also have the evosax-style pair, for objectives evaluated
+outside JAX (both jitted):
+
+* ``ask(state, problem, config) -> (state, x)``: the candidates x (pop, d) in ORIGINAL
+  variables, what the objective receives;
+* ``tell(state, x, values, problem, config) -> state``: the update from their values (pop,);
+* ``objective(state, problem) -> BoxProblem``: whose ``fun`` gives those values (the
+  relaxation while a two-stage run is on it, else the problem).
+
+``step`` is exactly ``ask``, one batched evaluation, ``tell``: on the CPU a host loop of
+ask/tell gives bitwise the states of ``step``. The private parts are assembled once, by
+:func:`build`.
 
 Every jitted function that traces ``problem.fun`` is compiled with ``problem.compiler_options``
 (see :func:`problem_jit`): MJX on XLA:CPU needs its fusion pass disabled, per compiled function.
 
 States are frozen dataclass pytrees of arrays (``state.replace(...)``), saved bit-exactly with
-:func:`save_state` / :func:`load_state`. A NaN objective value is stored as +inf everywhere, so
-it can never be the best.
+:func:`save_state` / :func:`load_state`. A NaN objective value is stored as +inf everywhere
+(:func:`clean_values`), so it can never be the best.
 
 Optimizers work on scaled variables ``z = x * problem.scale`` (the study optimizes B*1e4 and
 C*1e2); the objective always receives original variables ``x = z / scale``.
@@ -38,7 +51,7 @@ import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
-from typing import Any, Protocol, TypeVar
+from typing import Any, ClassVar, Protocol, Self, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -46,14 +59,19 @@ import numpy as np
 
 __all__ = [
     "BoxProblem",
+    "ConfigBase",
+    "Method",
     "Optimizer",
     "Result",
     "RunOutput",
+    "build",
+    "clean_values",
     "from_dict",
     "load_state",
     "problem_jit",
     "pytree_dataclass",
     "reflect_into_box",
+    "resolve_aliases",
     "run",
     "save_state",
 ]
@@ -76,8 +94,26 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
 
 
+def resolve_aliases(cls: type, values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` with the old option names of ``cls.ALIASES`` replaced by the current ones.
+
+    Raises ``ValueError`` if an option is given under both names.
+    """
+    out = dict(values)
+    for old, new in getattr(cls, "ALIASES", {}).items():
+        if old in out:
+            if new in out:
+                raise ValueError(
+                    f"{cls.__module__}.{cls.__name__}: option {new!r} is given twice, also under "
+                    f"its old name {old!r}; give only {new!r}"
+                )
+            out[new] = out.pop(old)
+    return out
+
+
 def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
-    """Build config ``cls`` from a mapping, rejecting unknown keys with the list of allowed ones."""
+    """Build config ``cls`` from a mapping: old names mapped, unknown keys rejected (listed)."""
+    values = resolve_aliases(cls, values)
     allowed = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
     unknown = sorted(set(values) - set(allowed))
     if unknown:
@@ -85,6 +121,27 @@ def from_dict(cls: type[T], values: Mapping[str, Any]) -> T:
             f"unknown {cls.__module__}.{cls.__name__} option(s) {unknown}; allowed: {allowed}"
         )
     return cls(**values)
+
+
+class ConfigBase:
+    """Base of the optimizers' frozen ``Config`` dataclasses: ``from_dict`` and old names.
+
+    ``ALIASES`` maps an old option name to its current field (``{"tolfun":
+    "function_tolerance"}``), so that TOML files, ``--option`` values and the
+    ``optimizer_config`` of stored runs written with the old name keep loading.
+    """
+
+    ALIASES: ClassVar[Mapping[str, str]] = {}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> Self:
+        """Build from a mapping (e.g. a TOML table); unknown keys raise ``ValueError``."""
+        return from_dict(cls, values)
+
+    @classmethod
+    def resolve_aliases(cls, values: Mapping[str, Any]) -> dict[str, Any]:
+        """``values`` with old option names replaced by the current ones (see ``ALIASES``)."""
+        return resolve_aliases(cls, values)
 
 
 def split_config(
@@ -323,11 +380,7 @@ class BoxProblem:
 
     def eval_scaled(self, z: jax.Array) -> jax.Array:
         """Objective at scaled points (n, d) -> (n,), NaN mapped to +inf."""
-        f = jnp.asarray(self.fun(self.to_original(z)))
-        if f.shape != z.shape[:1]:
-            raise ValueError(f"problem.fun must map (n, d) to (n,); got {z.shape} -> {f.shape}")
-        f = f.astype(z.dtype)
-        return jnp.where(jnp.isnan(f), jnp.inf, f)
+        return clean_values(self.fun(self.to_original(z)), z)
 
     def value_and_grad_scaled(self, z: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Objective (n,) and its gradient (n, d) with respect to the SCALED variables.
@@ -368,8 +421,12 @@ def finite_mean(values: jax.Array) -> jax.Array:
     return jnp.where(jnp.any(finite), mean, jnp.inf)
 
 
-def nan_to_inf(f: jax.Array) -> jax.Array:
-    """Replace NaN by +inf so that a NaN can never be the minimum."""
+def clean_values(f: Any, z: jax.Array) -> jax.Array:
+    """Objective values (n,) of points z (n, d) in z's dtype, NaN as +inf (never the best)."""
+    f = jnp.asarray(f)
+    if f.shape != z.shape[:1]:
+        raise ValueError(f"the objective must map (n, d) to (n,); got {z.shape} -> {f.shape}")
+    f = f.astype(z.dtype)
     return jnp.where(jnp.isnan(f), jnp.inf, f)
 
 
@@ -397,24 +454,35 @@ class Result:
 
 
 class Optimizer(Protocol):
-    """What :func:`run` drives: the module functions with problem and config bound."""
+    """What :func:`run` drives: an optimizer module (``ga``, ``cmaes``, ``multistart``) or a
+    :class:`Method`; every function takes the problem and the module's ``Config``."""
 
     name: str
-    problem: BoxProblem
-    config: Any
+    Config: type
 
-    def init(self, key: jax.Array) -> Any: ...
+    def init(self, key: jax.Array, problem: BoxProblem, config: Any = None) -> Any: ...
 
-    def step(self, state: Any) -> Any: ...
+    def step(self, state: Any, problem: BoxProblem, config: Any = None) -> Any: ...
 
-    def result(self, state: Any) -> Result: ...
+    def result(self, state: Any, problem: BoxProblem, config: Any = None) -> Result: ...
 
-    def metrics(self, state: Any) -> dict[str, float]: ...
+    def metrics(self, state: Any) -> dict[str, jax.Array]: ...
+
+
+def host_metrics(m: Mapping[str, jax.Array]) -> dict[str, Any]:
+    """The history fields of ``metrics(state)`` as host scalars (float, int, bool)."""
+    return {
+        "best_f": float(m["best_f"]),
+        "mean_f": float(m["mean_f"]),
+        "n_fev": int(m["n_fev"]),
+        "n_gev": int(m["n_gev"]),
+        "stopped": bool(m["stopped"]),
+    }
 
 
 @dataclasses.dataclass(frozen=True)
 class Bound:
-    """A concrete :class:`Optimizer`: module functions with problem and config bound."""
+    """An optimizer's functions with problem and config bound (what ``make`` returns)."""
 
     name: str
     problem: BoxProblem
@@ -438,14 +506,183 @@ class Bound:
 
     def metrics(self, state: Any) -> dict[str, float]:
         """History fields: best_f, mean_f, n_fev, n_gev, stopped (host scalars)."""
-        m = self.metrics_fn(state)
-        return {
-            "best_f": float(m["best_f"]),
-            "mean_f": float(m["mean_f"]),
-            "n_fev": int(m["n_fev"]),
-            "n_gev": int(m["n_gev"]),
-            "stopped": bool(m["stopped"]),
-        }
+        return host_metrics(self.metrics_fn(state))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Method:
+    """An optimizer's public functions (an :class:`Optimizer`), made by :func:`build`.
+
+    ``ask``, ``tell`` and ``objective`` are ``None`` for a method without the ask/tell pair
+    (the multistart, whose line searches evaluate inside its step).
+    """
+
+    name: str
+    Config: type
+    init: Callable[..., Any]
+    step: Callable[..., Any]
+    result: Callable[..., Result]
+    metrics: Callable[[Any], dict[str, jax.Array]]
+    make: Callable[..., Bound]
+    ask: Callable[..., tuple[Any, jax.Array]] | None = None
+    tell: Callable[..., Any] | None = None
+    objective: Callable[[Any, BoxProblem], BoxProblem] | None = None
+
+
+def build(
+    name: str,
+    config_type: type,
+    *,
+    init: Callable[..., Any],
+    result: Callable[..., Result],
+    metrics: Callable[[Any], dict[str, jax.Array]],
+    dynamic: Sequence[str],
+    advance: Callable[..., Any] | None = None,
+    ask: Callable[..., tuple[jax.Array, Any]] | None = None,
+    tell: Callable[..., Any] | None = None,
+    two_stage: bool = False,
+    split: Callable[[Any, BoxProblem], tuple[Any, dict[str, jax.Array]]] | None = None,
+) -> Method:
+    """Assemble an optimizer's public jitted functions from its private ones.
+
+    Args:
+        name: the method's name (checkpoints' ``meta.json``, :class:`Bound`).
+        config_type: its ``Config``; ``None`` configs mean ``config_type()``.
+        init, result: the public ``init(key, problem, config)`` and ``result(state, problem,
+            config)``, used as given.
+        metrics: ``metrics(state) -> dict`` of jax scalars (jitted here).
+        dynamic: the ``Config`` fields passed to the jitted functions as traced scalars.
+        advance: ``advance(state, hyper, problem, config[, relaxed]) -> state``, one step of a
+            method without ask/tell.
+        ask: ``ask(state, hyper, problem, config) -> (z, aux)``: the candidates z (pop, d) in
+            scaled variables, and whatever ``tell`` needs of the sampling (a pytree); a pure
+            function of the state, so ``tell`` recomputes it bit for bit.
+        tell: ``tell(state, z, aux, f, hyper, problem, config[, relaxed]) -> state``, with ``f``
+            (pop,) the values of z (NaN already +inf); the state's key advances here.
+        two_stage: the state has a ``phase`` (0 on ``problem.relaxation``): ``advance``/``tell``
+            get ``relaxed=`` and run under :func:`by_phase`.
+        split: ``split(config, problem) -> (static config, hyper)``; default
+            :func:`split_config` of ``dynamic`` in the problem's float dtype.
+
+    A state whose ``stop_code`` is not 0 is returned unchanged by ``step`` and ``tell``.
+    """
+    if (advance is None) == (ask is None or tell is None):
+        raise TypeError("build needs either advance, or both ask and tell")
+
+    def hyperparameters(problem: BoxProblem, config: Any) -> tuple[Any, dict[str, jax.Array]]:
+        config = config_type() if config is None else config
+        if split is not None:
+            return split(config, problem)
+        return split_config(config, dynamic, problem.float_dtype)
+
+    def staged(fn: Callable[..., Any], state: Any, hyper: Any, problem: BoxProblem, config: Any):
+        if two_stage:
+            return by_phase(fn, state, hyper, problem, config)
+        return fn(state, hyper, problem, config)
+
+    def unless_stopped(state: Any, update: Callable[[Any], Any]) -> Any:
+        return jax.lax.cond(state.stop_code != 0, lambda s: s, update, state)
+
+    if advance is None:
+
+        def advance(state: Any, hyper: Any, problem: BoxProblem, config: Any, **relaxed: bool):
+            z, aux = ask(state, hyper, problem, config)
+            target = problem.relaxation if relaxed.get("relaxed") else problem
+            return tell(state, z, aux, target.eval_scaled(z), hyper, problem, config, **relaxed)
+
+    @problem_jit
+    def fused(state: Any, hyper: Any, problem: BoxProblem, config: Any) -> Any:
+        return unless_stopped(state, lambda s: staged(advance, s, hyper, problem, config))
+
+    def step(state: Any, problem: BoxProblem, config: Any = None) -> Any:
+        """One jitted step: a generation (ask, one batched evaluation, tell) or a block of
+        iterations; a stopped state is returned unchanged."""
+        static, hyper = hyperparameters(problem, config)
+        return fused(state, hyper, problem=problem, config=static)
+
+    jitted_metrics = jax.jit(metrics)
+
+    def make(problem: BoxProblem, config: Any = None) -> Bound:
+        """Bind ``problem`` and ``config``: ``opt.init(key)``, ``opt.step(state)``, ..."""
+        config = config_type() if config is None else config
+        return Bound(name, problem, config, init, step, result, jitted_metrics)
+
+    functions = {"step": step, "make": make}
+    if ask is not None:
+        functions.update(_ask_tell(ask, tell, hyperparameters, staged, unless_stopped, two_stage))
+    return Method(
+        name=name,
+        Config=config_type,
+        init=init,
+        result=result,
+        metrics=jitted_metrics,
+        **functions,
+    )
+
+
+def _ask_tell(
+    ask: Callable[..., Any],
+    tell: Callable[..., Any],
+    hyperparameters: Callable[..., Any],
+    staged: Callable[..., Any],
+    unless_stopped: Callable[..., Any],
+    two_stage: bool,
+) -> dict[str, Callable[..., Any]]:
+    """The public ``ask``, ``tell`` and ``objective`` of :func:`build`."""
+
+    @problem_jit
+    def ask_jit(state: Any, hyper: Any, problem: BoxProblem, config: Any) -> jax.Array:
+        return problem.to_original(ask(state, hyper, problem, config)[0])
+
+    @problem_jit
+    def tell_jit(
+        state: Any, values: jax.Array, hyper: Any, problem: BoxProblem, config: Any
+    ) -> Any:
+        z, aux = ask(state, hyper, problem, config)
+        f = clean_values(values, z)
+
+        def update(s: Any, hyper: Any, problem: BoxProblem, config: Any, **relaxed: bool) -> Any:
+            return tell(s, z, aux, f, hyper, problem, config, **relaxed)
+
+        return unless_stopped(state, lambda s: staged(update, s, hyper, problem, config))
+
+    def ask_public(state: Any, problem: BoxProblem, config: Any = None) -> tuple[Any, jax.Array]:
+        """The next candidates x (pop, d), ORIGINAL variables, in the problem's float dtype.
+
+        Evaluate them with ``objective(state, problem).fun`` (or an equivalent non-JAX
+        function) and pass the values to ``tell``. The returned state is ``state`` itself: the
+        candidates are a pure function of it, and ``tell`` derives the same scaled points.
+        """
+        static, hyper = hyperparameters(problem, config)
+        return state, ask_jit(state, hyper, problem=problem, config=static)
+
+    def tell_public(
+        state: Any, candidates: Any, values: Any, problem: BoxProblem, config: Any = None
+    ) -> Any:
+        """The state after a generation whose candidates (pop, d) have objective ``values``.
+
+        ``state`` and ``candidates`` are those of ``ask``; ``values`` (pop,) are of
+        ``objective(state, problem)`` (NaN is taken as +inf). A stopped state is returned
+        unchanged. The update uses the exact scaled points, not ``candidates * scale``.
+        """
+        static, hyper = hyperparameters(problem, config)
+        pop = np.shape(values)
+        want = (pop[0] if pop else -1, problem.dim)
+        if len(pop) != 1 or np.shape(candidates) != want:
+            raise ValueError(
+                f"tell needs candidates (pop, {problem.dim}) and values (pop,) as ask gave; got "
+                f"{np.shape(candidates)} and {pop}"
+            )
+        return tell_jit(state, values, hyper, problem=problem, config=static)
+
+    def objective(state: Any, problem: BoxProblem) -> BoxProblem:
+        """The problem whose ``fun`` gives ``tell``'s values: ``problem.relaxation`` while a
+        two-stage run is on it (``state.phase == 0``), else ``problem`` (host-side)."""
+        if two_stage and problem.relaxation is not None and int(state.phase) == 0:
+            return problem.relaxation
+        return problem
+
+    return {"ask": ask_public, "tell": tell_public, "objective": objective}
 
 
 def as_raw_key(key: jax.Array) -> jax.Array:
@@ -526,7 +763,7 @@ def _write_json(path: str, obj: Any) -> None:
 
 
 def run(
-    opt: Any,
+    opt: Optimizer,
     key: jax.Array,
     problem: BoxProblem,
     config: Any = None,
@@ -536,10 +773,10 @@ def run(
     checkpoint_dir: str | os.PathLike[str] | None = None,
     checkpoint_every: int = 0,
 ) -> RunOutput:
-    """Drive an optimizer module (``ga``, ``cmaes``, ``multistart``) for up to ``max_steps`` steps.
+    """Drive an :class:`Optimizer` for up to ``max_steps`` steps.
 
     Args:
-        opt: an optimizer module (anything with ``make(problem, config)`` and ``Config``).
+        opt: an optimizer module (``ga``, ``cmaes``, ``multistart``) or a :class:`Method`.
         key: PRNG key (raw uint32 or typed).
         problem: the :class:`BoxProblem`.
         config: the module's ``Config``; ``None`` uses its defaults.
@@ -556,12 +793,11 @@ def run(
     check_range("max_steps", max_steps, 0, None, integer=True)
     check_range("checkpoint_every", checkpoint_every, 0, None, integer=True)
     config = opt.Config() if config is None else config
-    bound: Bound = opt.make(problem, config)
-    state = bound.init(key)
+    state = opt.init(key, problem, config)
     history: dict[str, list[float]] = {k: [] for k in _HISTORY_FIELDS}
     start, wall0 = 0, 0.0
     meta = {
-        "optimizer": bound.name,
+        "optimizer": opt.name,
         "config": repr(config),
         "dim": problem.dim,
         "key": np.asarray(as_raw_key(key)).tolist(),
@@ -592,13 +828,13 @@ def run(
     t0 = time.perf_counter()
     stop = "max_steps"
     step = start
-    if start > 0 and bound.metrics(state)["stopped"]:
+    if start > 0 and host_metrics(opt.metrics(state))["stopped"]:
         stop = "optimizer"
     else:
         while step < max_steps:
-            state = bound.step(state)
+            state = opt.step(state, problem, config)
             step += 1
-            record = bound.metrics(state)
+            record = host_metrics(opt.metrics(state))
             stopped = record.pop("stopped")
             record = {"step": step, **record, "wall_s": wall0 + time.perf_counter() - t0}
             for k in _HISTORY_FIELDS:
@@ -616,4 +852,6 @@ def run(
         k: np.asarray(v, dtype=np.int64 if k in ("step", "n_fev", "n_gev") else np.float64)
         for k, v in history.items()
     }
-    return RunOutput(result=bound.result(state), state=state, history=hist, stop=stop)
+    return RunOutput(
+        result=opt.result(state, problem, config), state=state, history=hist, stop=stop
+    )

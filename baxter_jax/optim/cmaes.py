@@ -23,9 +23,10 @@ point and the reported solution are evaluated points.
 Initial distribution: mean = box centre (or ``x0``), ``sigma = sigma0 * mean(width)`` and
 ``C = diag((width / mean(width))**2)``, i.e. per-coordinate standard deviations
 ``sigma0 * width_i`` in scaled variables. Stopping (Hansen's ``cma`` names): ``tolfun`` (range of
-the current values and of the best values of the last ``10 + ceil(30 d / lambda)`` generations),
-``tolx`` (``sigma * max(sqrt(diag C), |p_c|) < tolx``, scaled variables), ``conditioncov``
-(condition number of C above ``condition_limit``), non-finite state, or ``max_generations``.
+the current values and of the best values of the last ``10 + ceil(30 d / lambda)`` generations
+below ``function_tolerance``), ``tolx`` (``sigma * max(sqrt(diag C), |p_c|) <
+step_tolerance``, scaled variables), ``conditioncov`` (condition number of C above
+``condition_limit``), non-finite state, or ``max_generations``.
 
 Relaxation first (``relaxed_fraction > 0`` and a problem with a ``relaxation``, e.g. the
 ``strict`` preset's energy without its penalty): a two-stage penalty continuation (the
@@ -37,7 +38,8 @@ relaxation's best point, for the remaining generations. Under an exact penalty t
 optimum beside an infeasible low-energy region (the strict preset's arrival-limited strip next
 to the slow box corner) has a basin that CMA-ES from the box centre almost never enters; the
 relaxation's optimum lies in it. ``best_f`` is a value of the problem itself, +inf before the
-restart.
+restart. With ``ask``/``tell``, the values are those of ``objective(state, problem)``: the
+relaxation's while ``state.phase == 0``, the problem's after.
 
 Restarts (``restarts > 0``): when one of the criteria ``tolfun``/``tolx``/``conditioncov`` fires on
 the problem itself before ``max_generations``, the run restarts with a fresh distribution
@@ -51,44 +53,46 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .base import (
-    Bound,
     BoxProblem,
+    ConfigBase,
     Result,
     as_raw_key,
-    by_phase,
+    build,
+    check_choice,
     check_range,
     finite_mean,
-    from_dict,
-    problem_jit,
     pytree_dataclass,
-    split_config,
 )
 
 __all__ = [
     "Config",
     "State",
+    "ask",
     "box_transform",
     "box_transform_inverse",
     "init",
     "make",
     "metrics",
+    "name",
+    "objective",
     "result",
     "step",
+    "tell",
 ]
 
 RUNNING, MAX_GENERATIONS, TOLFUN, TOLX, CONDITION, NUMERICS = range(6)
 # Hyperparameters passed to the jitted step as traced values (changing them does not recompile).
 DYNAMIC = (
     "max_generations",
-    "tolfun",
-    "tolx",
+    "function_tolerance",
+    "step_tolerance",
     "condition_limit",
     "sigma0",
     "relaxed_fraction",
@@ -99,16 +103,16 @@ DYNAMIC = (
 REASONS = {
     RUNNING: "running",
     MAX_GENERATIONS: "maximum number of generations reached",
-    TOLFUN: "tolfun: range of recent objective values below tolfun",
-    TOLX: "tolx: step size in every coordinate below tolx",
+    TOLFUN: "tolfun: range of recent objective values below function_tolerance",
+    TOLX: "tolx: step size in every coordinate below step_tolerance",
     CONDITION: "conditioncov: condition number of the covariance above condition_limit",
     NUMERICS: "non-finite mean, step size or covariance",
 }
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-    """CMA-ES hyperparameters.
+class Config(ConfigBase):
+    """CMA-ES hyperparameters (old option names in ``ALIASES`` are accepted by ``from_dict``).
 
     Attributes:
         population_size: lambda; ``None`` = ``4 + floor(3 ln d)``.
@@ -116,16 +120,18 @@ class Config:
         sigma0: initial standard deviation as a fraction of each box width (scaled variables).
         x0: initial mean in ORIGINAL variables (d values inside the box); ``None`` = box centre.
         max_generations: generation limit.
-        tolfun: stop when recent objective values span less than this.
-        tolx: stop when all coordinate standard deviations are below this (scaled variables).
-        tolfun_window: generations of best values in the tolfun test; ``None`` =
+        function_tolerance: stop when recent objective values span less than this (Hansen's
+            ``tolfun``), objective units.
+        step_tolerance: stop when all coordinate standard deviations are below this (Hansen's
+            ``tolx``), scaled variables.
+        function_tolerance_window: generations of best values in the tolfun test; ``None`` =
             ``10 + ceil(30 d / lambda)``.
         condition_limit: stop when the covariance's condition number exceeds this.
         relaxed_fraction: on a problem with a ``relaxation``, at most this fraction of
             ``max_generations`` is spent on the relaxation (it ends earlier when one of the
             stopping criteria above fires on it); 0 skips the relaxation.
         restart_sigma0: ``sigma0`` of the restart on the problem from the relaxation's best point.
-        bounds: 'transform' (the smooth box transformation above) or 'clip': evaluate the
+        bound_handling: 'transform' (the smooth box transformation above) or 'clip': evaluate the
             projection of each sample onto the box and rank samples by the value plus
             ``clip_penalty * sum(((x - clip(x)) / width)**2)`` (Hansen's boundary handling by
             projection with a quadratic penalty on the distance; the penalty keeps the
@@ -140,15 +146,22 @@ class Config:
     sigma0: float = 0.3
     x0: tuple[float, ...] | None = None
     max_generations: int = 1000
-    tolfun: float = 1e-11
-    tolx: float = 1e-11
-    tolfun_window: int | None = None
+    function_tolerance: float = 1e-11
+    step_tolerance: float = 1e-11
+    function_tolerance_window: int | None = None
     condition_limit: float = 1e14
     relaxed_fraction: float = 0.0
     restart_sigma0: float = 0.1
     restarts: int = 0
-    bounds: str = "transform"
+    bound_handling: str = "transform"
     clip_penalty: float = 1.0
+
+    ALIASES: ClassVar[dict[str, str]] = {
+        "tolfun": "function_tolerance",
+        "tolx": "step_tolerance",
+        "tolfun_window": "function_tolerance_window",
+        "bounds": "bound_handling",
+    }
 
     def __post_init__(self) -> None:
         if self.population_size is not None:
@@ -160,22 +173,18 @@ class Config:
             x0 = tuple(float(v) for v in np.asarray(self.x0, dtype=np.float64).reshape(-1))
             object.__setattr__(self, "x0", x0)
         check_range("max_generations", self.max_generations, 1, None, integer=True)
-        check_range("tolfun", self.tolfun, 0.0, None)
-        check_range("tolx", self.tolx, 0.0, None)
-        if self.tolfun_window is not None:
-            check_range("tolfun_window", self.tolfun_window, 1, None, integer=True)
+        check_range("function_tolerance", self.function_tolerance, 0.0, None)
+        check_range("step_tolerance", self.step_tolerance, 0.0, None)
+        if self.function_tolerance_window is not None:
+            check_range(
+                "function_tolerance_window", self.function_tolerance_window, 1, None, integer=True
+            )
         check_range("condition_limit", self.condition_limit, 1.0, None, low_open=True)
         check_range("relaxed_fraction", self.relaxed_fraction, 0.0, 1.0, high_open=True)
         check_range("restart_sigma0", self.restart_sigma0, 0.0, None, low_open=True)
         check_range("restarts", self.restarts, 0, None, integer=True)
-        if self.bounds not in ("transform", "clip"):
-            raise ValueError(f"bounds must be 'transform' or 'clip', got {self.bounds!r}")
+        check_choice("bound_handling", self.bound_handling, ("transform", "clip"))
         check_range("clip_penalty", self.clip_penalty, 0.0, None)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> Config:
-        """Build from a mapping (e.g. a TOML table); unknown keys raise ``ValueError``."""
-        return from_dict(cls, values)
 
 
 class Constants(NamedTuple):
@@ -210,7 +219,7 @@ def constants(d: int, config: Config) -> Constants:
     c_1 = 2 / ((d + 1.3) ** 2 + mu_eff)
     c_mu = min(1 - c_1, 2 * (mu_eff - 2 + 1 / mu_eff) / ((d + 2) ** 2 + mu_eff))
     chi_n = math.sqrt(d) * (1 - 1 / (4 * d) + 1 / (21 * d * d))
-    window = config.tolfun_window or 10 + math.ceil(30 * d / lam)
+    window = config.function_tolerance_window or 10 + math.ceil(30 * d / lam)
     return Constants(lam, mu, weights, mu_eff, c_sigma, d_sigma, c_c, c_1, c_mu, chi_n, window)
 
 
@@ -322,8 +331,10 @@ def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> S
             raise ValueError(
                 f"x0 must be {problem.dim} values inside [lower, upper], got {list(config.x0)}"
             )
-        mean = _from_box(problem.to_scaled(jnp.asarray(x0, dt)), lower, upper, config.bounds)
-    start = _to_box(mean, lower, upper, config.bounds)
+        mean = _from_box(
+            problem.to_scaled(jnp.asarray(x0, dt)), lower, upper, config.bound_handling
+        )
+    start = _to_box(mean, lower, upper, config.bound_handling)
     return State(
         key=as_raw_key(key),
         generation=jnp.int32(0),
@@ -368,7 +379,7 @@ def _restarted(
         stop_code=jnp.int32(RUNNING),
         **fields,
         **_distribution(
-            _from_box(centre, lower, upper, config.bounds),
+            _from_box(centre, lower, upper, config.bound_handling),
             sigma0.astype(lower.dtype),
             lower,
             upper,
@@ -377,14 +388,25 @@ def _restarted(
     )
 
 
-def _generation(
-    state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config, relaxed: bool
-) -> State:
-    """One generation on ``problem`` (``relaxed=False``) or on its relaxation (``relaxed=True``)."""
+class _Sample(NamedTuple):
+    """What ``_tell`` needs of ``_ask``'s sampling (scaled variables)."""
+
+    key: jax.Array  # the state's next PRNG key
+    k_restart: jax.Array  # the key of a restart's random mean
+    eigval: jax.Array  # (d,) eigenvalues of C (clipped at 0), ascending
+    basis: jax.Array  # (d, d) eigenvectors of C
+    scales: jax.Array  # (d,) sqrt(eigval)
+    y: jax.Array  # (lambda, d) steps before sigma: x = mean + sigma * y
+    x: jax.Array  # (lambda, d) genotypes
+
+
+def _ask(
+    state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config
+) -> tuple[jax.Array, _Sample]:
+    """lambda samples: their evaluated box points (lambda, d) and the sampling (scaled)."""
     c = constants(problem.dim, config)
     lower, upper = problem.scaled_bounds()
     dt = lower.dtype
-    weights = jnp.asarray(c.weights, dt)
     key, k_z, k_restart = jax.random.split(state.key, 3)
     eigval, basis = jnp.linalg.eigh(state.cov)
     eigval = jnp.maximum(eigval, 0.0)
@@ -392,10 +414,29 @@ def _generation(
     z = jax.random.normal(k_z, (c.lam, problem.dim), dt)
     y = (z * scales) @ basis.T
     x = state.mean + state.sigma * y
-    x_eval = _to_box(x, lower, upper, config.bounds)
-    f = (problem.relaxation if relaxed else problem).eval_scaled(x_eval)
+    x_eval = _to_box(x, lower, upper, config.bound_handling)
+    return x_eval, _Sample(key, k_restart, eigval, basis, scales, y, x)
+
+
+def _tell(
+    state: State,
+    x_eval: jax.Array,
+    sample: _Sample,
+    f: jax.Array,
+    hyper: dict[str, jax.Array],
+    problem: BoxProblem,
+    config: Config,
+    relaxed: bool,
+) -> State:
+    """The update from the values f (lambda,) of ``_ask``'s points x_eval, on ``problem``
+    (``relaxed=False``) or on its relaxation (``relaxed=True``)."""
+    c = constants(problem.dim, config)
+    lower, upper = problem.scaled_bounds()
+    dt = lower.dtype
+    weights = jnp.asarray(c.weights, dt)
+    key, k_restart, eigval, basis, scales, y, x = sample
     f_sel = f  # what selection ranks: the value, plus the distance penalty under 'clip'
-    if config.bounds == "clip":
+    if config.bound_handling == "clip":
         outside = jnp.sum(((x - x_eval) / (upper - lower)) ** 2, axis=-1)
         f_sel = f + hyper["clip_penalty"].astype(dt) * outside
     order = jnp.argsort(f_sel, stable=True)
@@ -441,9 +482,9 @@ def _generation(
     span = jnp.maximum(jnp.max(history), jnp.max(f_sel)) - jnp.minimum(
         jnp.min(history), jnp.min(f_sel)
     )
-    tolfun = (phase_generation >= c.window) & (span < hyper["tolfun"])
-    tolx = jnp.all(sigma * jnp.sqrt(jnp.diag(cov)) < hyper["tolx"]) & jnp.all(
-        sigma * jnp.abs(p_c) < hyper["tolx"]
+    tolfun = (phase_generation >= c.window) & (span < hyper["function_tolerance"])
+    tolx = jnp.all(sigma * jnp.sqrt(jnp.diag(cov)) < hyper["step_tolerance"]) & jnp.all(
+        sigma * jnp.abs(p_c) < hyper["step_tolerance"]
     )
     condition = eigval[-1] > hyper["condition_limit"] * jnp.maximum(eigval[0], 0.0)
     finite = jnp.all(jnp.isfinite(mean)) & jnp.isfinite(sigma) & jnp.all(jnp.isfinite(cov))
@@ -492,22 +533,7 @@ def _generation(
     return jax.tree_util.tree_map(lambda a, b: jnp.where(switch, a, b), restart, new)
 
 
-@problem_jit
-def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
-    def advance(s: State) -> State:
-        return by_phase(_generation, s, hyper, problem, config)
-
-    return jax.lax.cond(state.stop_code != RUNNING, lambda s: s, advance, state)
-
-
-def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
-    """One generation: sample lambda points, evaluate them in one call, update (no-op if stopped)."""
-    static, hyper = split_config(config or Config(), DYNAMIC, problem.float_dtype)
-    return _step(state, hyper, problem=problem, config=static)
-
-
-@jax.jit
-def metrics(state: State) -> dict[str, jax.Array]:
+def _metrics(state: State) -> dict[str, jax.Array]:
     """History fields: best_f, mean_f (mean of the last generation's finite values), n_fev, ...
 
     Both are values of the problem itself: +inf while the run is on its relaxation.
@@ -543,6 +569,17 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> R
     )
 
 
-def make(problem: BoxProblem, config: Config | None = None) -> Bound:
-    """Bind ``problem`` and ``config``: ``opt.init(key)``, ``opt.step(state)``, ``opt.result(state)``."""
-    return Bound("cmaes", problem, config or Config(), init, step, result, metrics)
+_METHOD = build(
+    "cmaes",
+    Config,
+    init=init,
+    result=result,
+    metrics=_metrics,
+    dynamic=DYNAMIC,
+    ask=_ask,
+    tell=_tell,
+    two_stage=True,
+)
+name = _METHOD.name
+step, ask, tell, objective = _METHOD.step, _METHOD.ask, _METHOD.tell, _METHOD.objective
+metrics, make = _METHOD.metrics, _METHOD.make

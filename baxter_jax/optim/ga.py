@@ -32,7 +32,10 @@ replacement. **Stopping**: ``max_generations``, or the stall test of MATLAB's
 ``geometricWeighted``: the newest change has weight 1, older ones halve each generation). The
 ``+1`` in the denominator makes the change absolute near zero, relative elsewhere.
 
-The state keeps the population as ``(n_subpopulations, m, d)`` scaled variables.
+The state keeps the population as ``(n_subpopulations, m, d)`` scaled variables. ``step`` is
+``ask`` (steps 1-5), the evaluation, ``tell`` (migration, best, stopping); for an objective
+outside JAX, ``init(..., values=)`` takes the values of ``initial_population``. A problem's
+``relaxation`` is ignored: the GA always evaluates ``problem.fun``.
 """
 
 from __future__ import annotations
@@ -45,22 +48,34 @@ import jax
 import jax.numpy as jnp
 
 from .base import (
-    Bound,
     BoxProblem,
+    ConfigBase,
     Result,
     as_raw_key,
+    build,
     check_choice,
     check_range,
+    clean_values,
     evaluate_scaled,
     finite_mean,
-    from_dict,
-    problem_jit,
     pytree_dataclass,
     reflect_into_box,
-    split_config,
 )
 
-__all__ = ["Config", "State", "init", "make", "metrics", "result", "step"]
+__all__ = [
+    "Config",
+    "State",
+    "ask",
+    "init",
+    "initial_population",
+    "make",
+    "metrics",
+    "name",
+    "objective",
+    "result",
+    "step",
+    "tell",
+]
 
 RUNNING, MAX_GENERATIONS, STALL = 0, 1, 2
 # Hyperparameters passed to the jitted step as traced values (changing them does not recompile).
@@ -85,7 +100,7 @@ def _round_half_up(x: float) -> int:
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(ConfigBase):
     """GA hyperparameters (defaults: the study's MATLAB settings).
 
     Attributes:
@@ -142,11 +157,6 @@ class Config:
         check_range("mutation_scale", self.mutation_scale, 0.0, None, low_open=True)
         check_range("mutation_shrink", self.mutation_shrink, 0.0, 1.0)
         check_choice("bound_handling", self.bound_handling, ("reflect", "clip"))
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> Config:
-        """Build from a mapping (e.g. a TOML table); unknown keys raise ``ValueError``."""
-        return from_dict(cls, values)
 
     @property
     def subpopulation_size(self) -> int:
@@ -206,17 +216,37 @@ def _best(population: jax.Array, fitness: jax.Array) -> tuple[jax.Array, jax.Arr
     return population.reshape(-1, population.shape[-1])[i], flat_f[i]
 
 
-def init(key: jax.Array, problem: BoxProblem, config: Config | None = None) -> State:
-    """Uniform random initial population in the box, evaluated in one batched call."""
-    config = config or Config()
-    key = as_raw_key(key)
+def _initial(key: jax.Array, problem: BoxProblem, config: Config) -> tuple[jax.Array, jax.Array]:
+    """The state's key and the uniform initial population (S, m, d), scaled variables."""
     lower, upper = problem.scaled_bounds()
-    key, k0 = jax.random.split(key)
+    key, k0 = jax.random.split(as_raw_key(key))
     shape = (config.n_subpopulations, config.subpopulation_size, problem.dim)
-    population = jax.random.uniform(k0, shape, lower.dtype, lower, upper)
-    fitness = evaluate_scaled(population.reshape(-1, problem.dim), problem).reshape(shape[:2])
+    return key, jax.random.uniform(k0, shape, lower.dtype, lower, upper)
+
+
+def initial_population(
+    key: jax.Array, problem: BoxProblem, config: Config | None = None
+) -> jax.Array:
+    """The initial population x (population_size, d), ORIGINAL variables, that ``init`` uses."""
+    _, population = _initial(key, problem, config or Config())
+    return problem.to_original(population.reshape(-1, problem.dim))
+
+
+def init(
+    key: jax.Array, problem: BoxProblem, config: Config | None = None, values: Any = None
+) -> State:
+    """Uniform random initial population in the box, evaluated in one batched call.
+
+    ``values``: instead of that call, the (population_size,) objective values of
+    ``initial_population(key, problem, config)`` (for an objective outside JAX; NaN -> +inf).
+    """
+    config = config or Config()
+    key, population = _initial(key, problem, config)
+    flat = population.reshape(-1, problem.dim)
+    f = evaluate_scaled(flat, problem) if values is None else clean_values(values, flat)
+    fitness = f.reshape(population.shape[:2])
     best_x, best_f = _best(population, fitness)
-    history = jnp.full((config.stall_generations + 1,), jnp.nan, lower.dtype).at[-1].set(best_f)
+    history = jnp.full((config.stall_generations + 1,), jnp.nan, f.dtype).at[-1].set(best_f)
     return State(
         key=key,
         population=population,
@@ -298,9 +328,10 @@ def _stall_change(history: jax.Array, stall_test: str) -> jax.Array:
     return jnp.sum(weights * rel) / w
 
 
-def _generation(
+def _ask(
     state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config
-) -> State:
+) -> tuple[jax.Array, jax.Array]:
+    """The next generation (population_size, d), scaled variables, and the state's next key."""
     lower, upper = problem.scaled_bounds()
     key, k_uniform, k_normal = jax.random.split(state.key, 3)
     n_sub, d = config.n_subpopulations, problem.dim
@@ -312,7 +343,21 @@ def _generation(
     children = jax.vmap(_children, in_axes=(0, 0, 0, 0, None, None, None, None))(
         uniforms, normals, state.population, state.fitness, sigma, lower, upper, config
     )
-    fitness = problem.eval_scaled(children.reshape(-1, problem.dim)).reshape(children.shape[:2])
+    return children.reshape(-1, d), key
+
+
+def _tell(
+    state: State,
+    z: jax.Array,
+    key: jax.Array,
+    f: jax.Array,
+    hyper: dict[str, jax.Array],
+    problem: BoxProblem,
+    config: Config,
+) -> State:
+    """Generation ``_ask`` gave (z (population_size, d), values f): migration, best, stopping."""
+    shape = (config.n_subpopulations, config.subpopulation_size)
+    children, fitness = z.reshape(shape + (problem.dim,)), f.reshape(shape)
     generation = state.generation + 1
     migrated = migrate(children, fitness, config)
     do_migrate = generation % hyper["migration_interval"] == 0
@@ -343,24 +388,7 @@ def _generation(
     )
 
 
-@problem_jit
-def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
-    return jax.lax.cond(
-        state.stop_code != RUNNING,
-        lambda s: s,
-        lambda s: _generation(s, hyper, problem, config),
-        state,
-    )
-
-
-def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
-    """One generation (jitted; a stopped state is returned unchanged)."""
-    static, hyper = split_config(config or Config(), DYNAMIC, problem.float_dtype)
-    return _step(state, hyper, problem=problem, config=static)
-
-
-@jax.jit
-def metrics(state: State) -> dict[str, jax.Array]:
+def _metrics(state: State) -> dict[str, jax.Array]:
     """History fields: best_f, mean_f (mean of the finite fitness values), n_fev, n_gev, stopped."""
     return {
         "best_f": state.best_f,
@@ -385,6 +413,16 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> R
     )
 
 
-def make(problem: BoxProblem, config: Config | None = None) -> Bound:
-    """Bind ``problem`` and ``config``: ``opt.init(key)``, ``opt.step(state)``, ``opt.result(state)``."""
-    return Bound("ga", problem, config or Config(), init, step, result, metrics)
+_METHOD = build(
+    "ga",
+    Config,
+    init=init,
+    result=result,
+    metrics=_metrics,
+    dynamic=DYNAMIC,
+    ask=_ask,
+    tell=_tell,
+)
+name = _METHOD.name
+step, ask, tell, objective = _METHOD.step, _METHOD.ask, _METHOD.tell, _METHOD.objective
+metrics, make = _METHOD.metrics, _METHOD.make

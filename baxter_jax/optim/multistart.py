@@ -44,8 +44,9 @@
    ``sqrt(eps)`` (1.49e-8 in float64). A finite-difference gradient costs ``d`` evaluations.
 
    Per-lane stopping (fmincon-like, scaled variables, infinity norms): projected gradient
-   ``||clip(z - g) - z||_inf <= gtol``; step ``||s||_inf <= xtol (1 + ||z||_inf)``; function
-   change ``|f_old - f_new| <= ftol (1 + |f_old|)``; ``max_iterations``; line-search failure.
+   ``||clip(z - g) - z||_inf <= gtol``; step ``||s||_inf <= step_tolerance (1 + ||z||_inf)``;
+   function change ``|f_old - f_new| <= function_tolerance (1 + |f_old|)``; ``max_iterations``;
+   line-search failure.
 4. **Relaxation first** (``relaxed_fraction > 0`` and a problem with a ``relaxation``, e.g. the
    ``strict`` preset's energy without its penalty): a two-stage penalty continuation (the
    sequential penalty method of Fiacco & McCormick with the weights 0 and the problem's own).
@@ -63,7 +64,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -71,16 +72,15 @@ import numpy as np
 from scipy.stats import qmc
 
 from .base import (
-    Bound,
     BoxProblem,
+    ConfigBase,
     Result,
     as_raw_key,
-    by_phase,
+    build,
     check_choice,
     check_range,
     evaluate_scaled,
     finite_mean,
-    from_dict,
     problem_jit,
     pytree_dataclass,
     split_config,
@@ -96,6 +96,7 @@ __all__ = [
     "init",
     "make",
     "metrics",
+    "name",
     "result",
     "step",
 ]
@@ -104,8 +105,8 @@ RUNNING, GTOL, XTOL, FTOL, MAX_ITERATIONS, LINE_SEARCH, NONFINITE = range(7)
 LANE_REASONS = {
     RUNNING: "running",
     GTOL: "projected gradient <= gtol",
-    XTOL: "relative step <= xtol",
-    FTOL: "relative function change <= ftol",
+    XTOL: "relative step <= step_tolerance",
+    FTOL: "relative function change <= function_tolerance",
     MAX_ITERATIONS: "maximum number of iterations reached",
     LINE_SEARCH: "line search failed along steepest descent",
     NONFINITE: "non-finite objective at the start point",
@@ -117,8 +118,8 @@ DYNAMIC = (
     "fd_step",
     "max_iterations",
     "gtol",
-    "xtol",
-    "ftol",
+    "step_tolerance",
+    "function_tolerance",
     "armijo",
     "wolfe",
     "backtrack",
@@ -129,8 +130,8 @@ DYNAMIC = (
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-    """Multistart hyperparameters (tolerances like fmincon's, 1e-6).
+class Config(ConfigBase):
+    """Multistart hyperparameters (tolerances like fmincon's, 1e-6; old names in ``ALIASES``).
 
     Attributes:
         n_starts: local searches run side by side.
@@ -142,8 +143,8 @@ class Config:
         max_iterations: iterations per lane (both stages, with a relaxation).
         iterations_per_step: fixed iterations done by one ``step``.
         gtol: projected-gradient tolerance (fmincon OptimalityTolerance), scaled variables.
-        xtol: relative step tolerance (fmincon StepTolerance).
-        ftol: relative function-change tolerance (fmincon FunctionTolerance).
+        step_tolerance: relative step tolerance (fmincon StepTolerance).
+        function_tolerance: relative function-change tolerance (fmincon FunctionTolerance).
         line_search: "armijo" (backtracking) or "wolfe" (Lewis-Overton bracketing).
         armijo: sufficient-decrease constant in (0, 1).
         wolfe: curvature constant of the Wolfe condition, in (armijo, 1).
@@ -164,8 +165,8 @@ class Config:
     max_iterations: int = 200
     iterations_per_step: int = 10
     gtol: float = 1e-6
-    xtol: float = 1e-6
-    ftol: float = 1e-6
+    step_tolerance: float = 1e-6
+    function_tolerance: float = 1e-6
     line_search: str = "armijo"
     armijo: float = 1e-4
     wolfe: float = 0.5
@@ -174,6 +175,11 @@ class Config:
     initial_step: float = 0.1
     dedup_tol: float = 1e-3
     relaxed_fraction: float = 0.0
+
+    ALIASES: ClassVar[dict[str, str]] = {
+        "xtol": "step_tolerance",
+        "ftol": "function_tolerance",
+    }
 
     def __post_init__(self) -> None:
         check_range("n_starts", self.n_starts, 1, None, integer=True)
@@ -194,8 +200,8 @@ class Config:
         check_range("max_iterations", self.max_iterations, 1, None, integer=True)
         check_range("iterations_per_step", self.iterations_per_step, 1, None, integer=True)
         check_range("gtol", self.gtol, 0.0, None)
-        check_range("xtol", self.xtol, 0.0, None)
-        check_range("ftol", self.ftol, 0.0, None)
+        check_range("step_tolerance", self.step_tolerance, 0.0, None)
+        check_range("function_tolerance", self.function_tolerance, 0.0, None)
         check_choice("line_search", self.line_search, LINE_SEARCHES)
         check_range("armijo", self.armijo, 0.0, 1.0, low_open=True, high_open=True)
         check_range("wolfe", self.wolfe, self.armijo, 1.0, low_open=True, high_open=True)
@@ -204,11 +210,6 @@ class Config:
         check_range("initial_step", self.initial_step, 0.0, None, low_open=True)
         check_range("dedup_tol", self.dedup_tol, 0.0, None)
         check_range("relaxed_fraction", self.relaxed_fraction, 0.0, 1.0, high_open=True)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> Config:
-        """Build from a mapping (e.g. a TOML table); unknown keys raise ``ValueError``."""
-        return from_dict(cls, values)
 
 
 @pytree_dataclass
@@ -608,8 +609,8 @@ def _iteration(
         [
             failed & state.fresh,
             accepted & (pg <= hyper["gtol"]),
-            accepted & (jnp.max(jnp.abs(s), axis=1) <= hyper["xtol"] * (1 + x_norm)),
-            accepted & (jnp.abs(f - f_new) <= hyper["ftol"] * (1 + jnp.abs(f))),
+            accepted & (jnp.max(jnp.abs(s), axis=1) <= hyper["step_tolerance"] * (1 + x_norm)),
+            accepted & (jnp.abs(f - f_new) <= hyper["function_tolerance"] * (1 + jnp.abs(f))),
             jnp.broadcast_to(state.clock + 1 >= limit, active.shape),
         ],
         [LINE_SEARCH, GTOL, XTOL, FTOL, MAX_ITERATIONS],
@@ -677,22 +678,7 @@ def _block(
     return jax.lax.cond(lanes_done, restart, lambda s: s, state)
 
 
-@problem_jit
-def _step(state: State, hyper: dict[str, jax.Array], problem: BoxProblem, config: Config) -> State:
-    def advance(s: State) -> State:
-        return by_phase(_block, s, hyper, problem, config)
-
-    return jax.lax.cond(state.stop_code != 0, lambda s: s, advance, state)
-
-
-def step(state: State, problem: BoxProblem, config: Config | None = None) -> State:
-    """``iterations_per_step`` iterations of every running lane (jitted; no-op once all stopped)."""
-    static, hyper = _split(config or Config(), problem)
-    return _step(state, hyper, problem=problem, config=static)
-
-
-@jax.jit
-def metrics(state: State) -> dict[str, jax.Array]:
+def _metrics(state: State) -> dict[str, jax.Array]:
     """History fields: best_f and mean_f over lanes (+inf on the relaxation), n_fev, n_gev, ..."""
     on_problem = state.phase == 1
     return {
@@ -705,11 +691,12 @@ def metrics(state: State) -> dict[str, jax.Array]:
 
 
 def distinct_minima(
-    z: np.ndarray, f: np.ndarray, codes: np.ndarray, width: np.ndarray, tol: float
+    z: np.ndarray, f: np.ndarray, width: np.ndarray, tol: float
 ) -> list[tuple[int, list[int]]]:
     """Greedy clustering of lane end points: (representative lane, member lanes), best first.
 
-    Shapes: z (n, d) scaled, f (n,), codes (n,), width (d,). Lanes with non-finite f are skipped.
+    Shapes: z (n, d) scaled, f (n,), width (d,); ``tol`` a fraction of the width. Lanes with
+    non-finite f are skipped.
     """
     clusters: list[tuple[int, list[int]]] = []
     for i in np.argsort(f, kind="stable"):
@@ -747,7 +734,7 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> M
             lanes=tuple(members),
             converged=bool(np.isin(codes[members], CONVERGED).any()),
         )
-        for rep, members in distinct_minima(z, f, codes, upper - lower, config.dedup_tol)
+        for rep, members in distinct_minima(z, f, upper - lower, config.dedup_tol)
     )
     stopped = bool(state.stop_code)
     reason = "all local searches stopped" if stopped else "running"
@@ -773,6 +760,16 @@ def result(state: State, problem: BoxProblem, config: Config | None = None) -> M
     )
 
 
-def make(problem: BoxProblem, config: Config | None = None) -> Bound:
-    """Bind ``problem`` and ``config``: ``opt.init(key)``, ``opt.step(state)``, ``opt.result(state)``."""
-    return Bound("multistart", problem, config or Config(), init, step, result, metrics)
+_METHOD = build(
+    "multistart",
+    Config,
+    init=init,
+    result=result,
+    metrics=_metrics,
+    dynamic=DYNAMIC,
+    advance=_block,
+    two_stage=True,
+    split=_split,
+)
+name = _METHOD.name
+step, metrics, make = _METHOD.step, _METHOD.metrics, _METHOD.make

@@ -158,9 +158,9 @@ def test_relaxation_stage_and_restart() -> None:
 
 
 def test_clip_bounds_with_distance_penalty() -> None:
-    """bounds='clip': every evaluated point is the projection onto the box; the optimum with
+    """bound_handling='clip': every evaluated point is the projection onto the box; the optimum with
     active bounds (sphere centred outside) and the interior one are found."""
-    cfg = cmaes.Config(bounds="clip")
+    cfg = cmaes.Config(bound_handling="clip")
     r = run(cmaes, jax.random.PRNGKey(1), sphere_out(), cfg, max_steps=1500).result
     assert np.all((r.x >= LOWER) & (r.x <= UPPER))
     rel = np.abs(r.x - SOLUTION_OUT) / WIDTH
@@ -168,8 +168,10 @@ def test_clip_bounds_with_distance_penalty() -> None:
     assert np.max(rel) < 1e-6
     r = run(cmaes, jax.random.PRNGKey(0), sphere_in(), cfg, max_steps=1500).result
     assert np.max(np.abs(r.x - CENTER_IN) / WIDTH) < 1e-6
-    with pytest.raises(ValueError, match="bounds must be 'transform' or 'clip', got 'mirror'"):
-        cmaes.Config(bounds="mirror")
+    with pytest.raises(
+        ValueError, match=r"bound_handling must be one of \['transform', 'clip'\], got 'mirror'"
+    ):
+        cmaes.Config(bound_handling="mirror")
     with pytest.raises(ValueError, match=r"clip_penalty must be a number in \[0.0, inf\)"):
         cmaes.Config(clip_penalty=-1.0)
 
@@ -178,8 +180,10 @@ def test_restarts_after_convergence_keep_the_best() -> None:
     """restarts=2: a run that converges restarts from a uniform random mean twice, then stops;
     the best point is never lost; restarts=0 stops at the first convergence."""
     problem = sphere_in()
-    once = run(cmaes, jax.random.PRNGKey(0), problem, cmaes.Config(tolfun=1e-8), max_steps=3000)
-    cfg = cmaes.Config(tolfun=1e-8, restarts=2, max_generations=3000)
+    once = run(
+        cmaes, jax.random.PRNGKey(0), problem, cmaes.Config(function_tolerance=1e-8), max_steps=3000
+    )
+    cfg = cmaes.Config(function_tolerance=1e-8, restarts=2, max_generations=3000)
     bound = cmaes.make(problem, cfg)
     state = bound.init(jax.random.PRNGKey(0))
     best, means = np.inf, []

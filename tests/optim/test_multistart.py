@@ -147,7 +147,8 @@ def test_distinct_minima_sorted_and_stationary(cfg: multistart.Config) -> None:
 def test_rastrigin_local_minima() -> None:
     """Gradient multistart ends in local minima of Rastrigin (the global one is 1 in 10^14 of the box)."""
     problem = rastrigin()
-    cfg = multistart.Config(ftol=1e-12)  # stop on the projected gradient or the step instead
+    # stop on the projected gradient or the step instead
+    cfg = multistart.Config(function_tolerance=1e-12)
     r = run(multistart, jax.random.PRNGKey(0), problem, cfg, max_steps=30).result
     assert r.stopped and r.fun < np.min(r.f_start)
     grad = jax.grad(lambda x: rastrigin_fun(x[None])[0])
