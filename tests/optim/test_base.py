@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -260,3 +261,30 @@ def test_box_points_are_inside_the_float64_box() -> None:
         x = problem.box_points(z[None])
         assert x.dtype == np.float64 and np.all((x >= problem.lower) & (x <= problem.upper))
     np.testing.assert_allclose(problem.box_points(lower32), problem.lower, rtol=1e-7, atol=0)
+
+
+def test_old_option_names_are_aliases() -> None:
+    """TOML files, --option values and stored runs' optimizer_config with the old names load."""
+    old = {"tolfun": 1e-3, "tolx": 1e-4, "tolfun_window": 5, "bounds": "clip"}
+    new = cmaes.Config(
+        function_tolerance=1e-3,
+        step_tolerance=1e-4,
+        function_tolerance_window=5,
+        bound_handling="clip",
+    )
+    assert cmaes.Config.from_dict(old) == new
+    assert cmaes.Config.resolve_aliases(old) == {
+        "function_tolerance": 1e-3,
+        "step_tolerance": 1e-4,
+        "function_tolerance_window": 5,
+        "bound_handling": "clip",
+    }
+    assert multistart.Config.from_dict({"ftol": 1e-9, "xtol": 1e-8}) == multistart.Config(
+        function_tolerance=1e-9, step_tolerance=1e-8
+    )
+    for cfg in (new, ga.Config(function_tolerance=1e-4), multistart.Config(step_tolerance=0.1)):
+        assert type(cfg).from_dict(dataclasses.asdict(cfg)) == cfg
+    with pytest.raises(ValueError, match="'function_tolerance' is given twice, also under its old"):
+        cmaes.Config.from_dict({"tolfun": 1e-3, "function_tolerance": 1e-4})
+    with pytest.raises(ValueError, match=r"unknown .*\['tol'\]"):
+        multistart.Config.from_dict({"tol": 1e-3})
