@@ -75,7 +75,7 @@ METHODS = {"ga": ga, "cmaes": cmaes, "multistart": multistart}
 # Runner defaults on top of each module's Config defaults (the GA's are the study's settings).
 # CMA-ES and the multistart solve a problem's relaxation first (strict: the energy without its
 # penalty, whose feasible optimum has a narrow basin); the multistart's Wolfe line search lets
-# BFGS cross the penalty's kinks. CMA-ES projects onto the box (bounds='clip'): the optima sit
+# BFGS cross the penalty's kinks. CMA-ES projects onto the box (bound_handling='clip'): the optima sit
 # on many bounds at once (paper: 12 of 14), whose basins the smooth box transformation makes
 # small; measured on the 2-core CPU, seeds 0-2, paper: 27.3737 J in all three with 'clip' against
 # 27.97 / 27.90 / 27.37 J with 'transform' (the GA: 27.372 J); paper-t5 28.2169 J in all three.
@@ -84,10 +84,10 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
     "cmaes": {
         "population_size": 64,
         "max_generations": 440,
-        "tolfun": 1e-6,
-        "tolx": 1e-6,
+        "function_tolerance": 1e-6,
+        "step_tolerance": 1e-6,
         "relaxed_fraction": 0.4,
-        "bounds": "clip",
+        "bound_handling": "clip",
     },
     "multistart": {
         "n_starts": 32,
@@ -139,7 +139,7 @@ def _write_history(path: str, history: dict[str, Any]) -> None:
 def optimizer_config(method: str, budget: int | None, options: dict[str, Any]) -> Any:
     """The effective Config: runner defaults, then ``options``, then the budget's generations."""
     module = METHODS[method]
-    merged = {**DEFAULT_OPTIONS[method], **options}
+    merged = {**DEFAULT_OPTIONS[method], **module.Config.resolve_aliases(options)}
     config = module.Config.from_dict(merged)
     if budget is None:
         return config
@@ -265,7 +265,13 @@ def optimize(
             raise ValueError(f"cannot resume: {resume_dir} holds no run (no config.json)")
         with open(config_path) as fh:
             stored = json.load(fh)
-        if stored.get("run") != identity:
+        run = stored.get("run", {})
+        if isinstance(run.get("optimizer_config"), dict) and run.get("method") in METHODS:
+            # folders written before the options were renamed (tolfun, bounds, ftol ...)
+            run["optimizer_config"] = METHODS[run["method"]].Config.resolve_aliases(
+                run["optimizer_config"]
+            )
+        if run != identity:
             old = stored.get("run", {})
             diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
             details = "; ".join(
