@@ -2,6 +2,8 @@
 
 Public API (everything else may change without notice):
     Evaluator, Task, EnergyReport        the cost and constraints (energy.py)
+    Move, energy_report, valid_inputs    pure functions of (B, C, move) for jit/vmap/grad (energy.py)
+    constraint_vector, constrained_objective, penalty    the strict constraints (energy.py)
     ArmParams, JOINT_NAMES, COEFFICIENT_SETS, box_bounds   parameters with their sources (params.py)
     joint_states, arrival_error_deg      S-curve trajectories (physics/trajectory.py)
     torque_fn, dh_frames                 inverse dynamics backends (physics/dynamics.py)
@@ -15,9 +17,15 @@ Public API (everything else may change without notice):
 from baxter_jax.energy import (
     EnergyReport,
     Evaluator,
+    Move,
     Task,
     bounds_violations,
+    constrained_objective,
+    constraint_vector,
     cpu_compiler_options,
+    energy_report,
+    penalty,
+    valid_inputs,
     validate_coefficients,
 )
 from baxter_jax.params import COEFFICIENT_SETS, JOINT_NAMES, ArmParams, box_bounds
@@ -36,19 +44,25 @@ __all__ = [
     "EnergyReport",
     "Evaluator",
     "Formulation",
+    "Move",
     "Task",
     "arrival_error_deg",
     "bounds_violations",
     "box_bounds",
     "calibrate_spring_stiffness",
+    "constrained_objective",
+    "constraint_vector",
     "cpu_compiler_options",
     "dh_frames",
+    "energy_report",
     "joint_states",
     "make_problem",
     "mj_model",
     "mjcf_xml",
     "optimize",
+    "penalty",
     "torque_fn",
+    "valid_inputs",
     "validate_coefficients",
 ]
 __version__ = "0.1.0"

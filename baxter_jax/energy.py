@@ -13,7 +13,7 @@ import dataclasses
 import math
 import warnings
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +23,7 @@ from jax import Array
 from baxter_jax import params
 from baxter_jax.params import ArmParams
 from baxter_jax.physics import timeloop, trajectory
-from baxter_jax.physics.dynamics import BACKENDS, torque_fn
+from baxter_jax.physics.dynamics import BACKENDS, TorqueFn, torque_fn
 from baxter_jax.util import sharding
 
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
@@ -76,6 +76,88 @@ class EnergyReport(NamedTuple):
     velocity_limit_ok: Array  # (...) bool
     arrival_ok: Array  # (...) bool
 
+    @property
+    def feasible(self) -> Array:
+        """(...) bool: every strict constraint met and the energy finite (NaN is never feasible)."""
+        xp = np if isinstance(self.energy_J, np.ndarray | np.generic | float) else jnp
+        return (
+            self.torque_limit_ok
+            & self.velocity_limit_ok
+            & self.arrival_ok
+            & xp.isfinite(self.energy_J)
+        )
+
+    def to_columns(self) -> dict[str, np.ndarray]:
+        """Flat 1-D numpy columns (one row per candidate), ready for ``pandas.DataFrame``.
+
+        ``energy_J``, ``energy_J_s0`` ... ``energy_J_w2``, ``peak_abs_torque_Nm_s0`` ...,
+        ``peak_abs_velocity_rad_s_s0`` ..., ``arrival_error_deg_s0`` ..., the three flags and
+        ``feasible``; leading batch shapes are flattened in C order.
+        """
+        energy = np.asarray(self.energy_J)
+        n = energy.size
+        columns: dict[str, np.ndarray] = {"energy_J": energy.reshape(n)}
+        for name, values in (
+            ("energy_J", self.energy_per_joint_J),
+            ("peak_abs_torque_Nm", self.peak_abs_torque_Nm),
+            ("peak_abs_velocity_rad_s", self.peak_abs_velocity_rad_s),
+            ("arrival_error_deg", self.arrival_error_deg),
+        ):
+            values = np.asarray(values).reshape(n, params.N_JOINTS)
+            for j, joint in enumerate(params.JOINT_NAMES):
+                columns[f"{name}_{joint}"] = values[:, j]
+        for name in ("torque_limit_ok", "velocity_limit_ok", "arrival_ok", "feasible"):
+            columns[name] = np.asarray(getattr(self, name)).reshape(n)
+        return columns
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Move:
+    """A point-to-point move as (traceable) arrays: the input of the pure functions below.
+
+    start_deg, end_deg: (..., 7) joint angles in degrees; t_final_s: (...) duration in s. Leading
+    shapes broadcast with each other and with the coefficients'. Under ``jit`` every field is a
+    traced input, so different moves share one compilation and ``grad`` reaches them.
+    """
+
+    start_deg: Array
+    end_deg: Array
+    t_final_s: Array
+
+    @classmethod
+    def of(cls, task: Task | None = None, dtype: Any = None) -> Move:
+        """The move of a :class:`Task` (default: the study's) as arrays of ``dtype``."""
+        task = task or Task()
+        dtype = dtype or jnp.result_type(float)
+        return cls(
+            jnp.asarray(task.start_deg, dtype),
+            jnp.asarray(task.end_deg, dtype),
+            jnp.asarray(task.t_final_s, dtype),
+        )
+
+
+def valid_inputs(B: Array, C: Array, move: Move) -> Array:
+    """(...) bool, traceable: whether (B, C, move) lie in the domain where the energy is defined.
+
+    B > 0, C >= 2 (else the acceleration is unbounded at t = 0), all finite, both end points
+    inside the joint ranges, 0 < t_f < inf. Outside it the pure functions return NaN or
+    meaningless numbers without raising (jit cannot raise on values): mask with this.
+    """
+    lo, hi = (jnp.asarray(v) for v in zip(*params.JOINT_RANGE_DEG, strict=True))
+
+    def in_range(angles: Array) -> Array:
+        return jnp.all(jnp.isfinite(angles) & (angles >= lo) & (angles <= hi), axis=-1)
+
+    coefficients = jnp.all(jnp.isfinite(B) & (B > 0) & jnp.isfinite(C) & (C >= 2), axis=-1)
+    t_f = jnp.asarray(move.t_final_s)
+    return (
+        coefficients
+        & in_range(move.start_deg)
+        & in_range(move.end_deg)
+        & (jnp.isfinite(t_f) & (t_f > 0))
+    )
+
 
 def trapezoid(y: Array, dt: float) -> Array:
     """Trapezoidal rule on a uniform grid along axis -2 of (..., T, 7)."""
@@ -122,6 +204,119 @@ def cpu_compiler_options(backend: str = "mjx") -> dict[str, str] | None:
     if backend == "mjx" and jax.default_backend() == "cpu":
         return {"xla_disable_hlo_passes": "fusion"}
     return None
+
+
+def energy_report(
+    B: Array,
+    C: Array,
+    move: Move | Task | None = None,
+    *,
+    torque: TorqueFn,
+    n_samples: int = params.N_SAMPLES,
+    energy_measure: str = "abs",
+    time_block: int | None = None,
+    precision: str = "highest",
+) -> EnergyReport:
+    """Energy, per-joint energy, peaks, arrival errors and flags of S-curves (pure, traceable).
+
+    B, C: (..., 7); move: a :class:`Move` of arrays (traced: any leading shape, ``grad`` reaches
+    the angles and t_f) or a :class:`Task` of numbers (constants: the grid is the exact host
+    grid; default the study's move); torque: an inverse-dynamics function
+    (:func:`~baxter_jax.physics.dynamics.torque_fn`); n_samples: uniform samples including both
+    ends (static); time_block: samples per iteration of the time loop
+    (:mod:`baxter_jax.physics.timeloop`), None for one vectorized pass. Returns arrays of the
+    broadcast leading shape (...).
+    """
+    move = Task() if move is None else move
+    B, C = jnp.asarray(B), jnp.asarray(C)
+    dtype = jnp.result_type(B, C)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+        B, C = B.astype(dtype), C.astype(dtype)
+    start = jnp.asarray(move.start_deg, dtype)
+    end = jnp.asarray(move.end_deg, dtype)
+    if isinstance(move, Task):  # constants: times in s on the exact host grid
+        t_final, scale = move.t_final_s, None
+        times = move.times()
+    else:  # traced: a grid in units of t_f, scaled inside
+        t_final = scale = jnp.asarray(move.t_final_s, dtype)
+        times = np.linspace(0.0, 1.0, n_samples)
+    if times.size != n_samples:
+        raise ValueError(f"the Task has {times.size} samples, n_samples is {n_samples}")
+    measure = jnp.abs if energy_measure == "abs" else lambda p: jnp.maximum(p, 0.0)
+
+    def point(s: Array) -> tuple[Array, Array, Array]:
+        t = s if scale is None else s * scale[..., None]
+        q, qd, qdd = trajectory.joint_states(B, C, t, start, end)
+        tau = torque(q, qd, qdd)
+        return measure(tau * qd), tau, qd
+
+    with jax.default_matmul_precision(precision):
+        if time_block is None or time_block >= n_samples:
+            power, tau, qd = point(jnp.asarray(times, dtype))
+            per_joint = trapezoid(power, (times[-1] - times[0]) / (n_samples - 1))
+            peak_tau = jnp.max(jnp.abs(tau), axis=-2)
+            peak_qd = jnp.max(jnp.abs(qd), axis=-2)
+        else:
+            t_blocks, w_blocks = (jnp.asarray(a, dtype) for a in timeloop.blocks(times, time_block))
+            lead = () if scale is None else scale.shape + (1,)
+            batch = jnp.broadcast_shapes(B.shape, C.shape, start.shape, end.shape, lead)[:-1]
+            per_joint, peak_tau, peak_qd = timeloop.reduce_over_time(
+                point, t_blocks, w_blocks, batch, dtype
+            )
+        if scale is not None:
+            per_joint = per_joint * scale[..., None]
+    arrival = trajectory.arrival_error_deg(B, C, t_final, start, end)
+    return EnergyReport(
+        energy_J=jnp.sum(per_joint, axis=-1),
+        energy_per_joint_J=per_joint,
+        peak_abs_torque_Nm=peak_tau,
+        peak_abs_velocity_rad_s=peak_qd,
+        arrival_error_deg=arrival,
+        torque_limit_ok=jnp.all(peak_tau <= jnp.asarray(params.TORQUE_LIMIT_NM, dtype), axis=-1),
+        velocity_limit_ok=jnp.all(
+            peak_qd <= jnp.asarray(params.VELOCITY_LIMIT_RAD_S, dtype), axis=-1
+        ),
+        arrival_ok=jnp.all(arrival <= params.ARRIVAL_TOLERANCE_DEG, axis=-1),
+    )
+
+
+def constraint_vector(report: EnergyReport) -> Array:
+    """The strict constraints as g(x) <= 0, (..., 21): peak |tau| / limit - 1 (7 joints), peak
+    |qd| / limit - 1 (7), arrival error / 0.5 deg - 1 (7), in that order (dimensionless)."""
+    dt = report.energy_J.dtype
+    return jnp.concatenate(
+        [
+            report.peak_abs_torque_Nm / jnp.asarray(params.TORQUE_LIMIT_NM, dt) - 1.0,
+            report.peak_abs_velocity_rad_s / jnp.asarray(params.VELOCITY_LIMIT_RAD_S, dt) - 1.0,
+            report.arrival_error_deg / params.ARRIVAL_TOLERANCE_DEG - 1.0,
+        ],
+        axis=-1,
+    )
+
+
+def constraint_violations(report: EnergyReport) -> dict[str, Array]:
+    """Normalized violations (...,) of the strict constraints, each >= 0 and 0 iff satisfied."""
+    g = jnp.maximum(constraint_vector(report), 0.0)
+    j = params.N_JOINTS
+    return {
+        "torque": jnp.sum(g[..., :j], axis=-1),
+        "velocity": jnp.sum(g[..., j : 2 * j], axis=-1),
+        "arrival": jnp.sum(g[..., 2 * j :], axis=-1),
+    }
+
+
+def penalty(report: EnergyReport, weight_J: float = params.PENALTY_WEIGHT_J) -> Array:
+    """Strict penalty ``w * sum_k (v_k + v_k**2)`` in J, (...); 0 on feasible points."""
+    return weight_J * sum(v + v * v for v in constraint_violations(report).values())
+
+
+def constrained_objective(
+    report: EnergyReport, penalty_weight_J: float = params.PENALTY_WEIGHT_J
+) -> Array:
+    """The strict preset's objective (J), (...): energy plus :func:`penalty`; equals the energy
+    wherever every constraint holds."""
+    return report.energy_J + penalty(report, penalty_weight_J)
 
 
 class Evaluator:
@@ -203,18 +398,9 @@ class Evaluator:
         self._jdtype = DTYPES[dtype]
         self._torque = torque_fn(backend, self.arm, self._jdtype)
         self._t = jnp.asarray(self.task.times(), self._jdtype)
-        self._dt = self.task.t_final_s / (self.task.n_samples - 1)
         self._start = jnp.asarray(self.task.start_deg, self._jdtype)
         self._end = jnp.asarray(self.task.end_deg, self._jdtype)
-        self._torque_limit = jnp.asarray(params.TORQUE_LIMIT_NM, self._jdtype)
-        self._velocity_limit = jnp.asarray(params.VELOCITY_LIMIT_RAD_S, self._jdtype)
         self._jit_cache: dict[str, Callable] = {}
-        self._time_blocks, self._grad_time_blocks = (
-            tuple(jnp.asarray(a, self._jdtype) for a in timeloop.blocks(self.task.times(), k))
-            if k < n_t
-            else None
-            for k in (self.time_block, self.grad_time_block)
-        )
 
     def __repr__(self) -> str:
         return (
@@ -244,57 +430,71 @@ class Evaluator:
             raise ValueError(f"B and C need a last axis of 7, got shapes {B.shape} and {C.shape}")
         return B, C
 
-    def joint_states(self, B: Array, C: Array) -> tuple[Array, Array, Array]:
-        """q (rad), qd (rad/s), qdd (rad/s^2) on the task's time grid, each (..., T, 7)."""
-        B, C = self._cast(B, C)
-        return trajectory.joint_states(B, C, self._t, self._start, self._end)
+    def move(self) -> Move:
+        """The evaluator's task as a :class:`Move` of arrays of its dtype."""
+        return Move.of(self.task, self._jdtype)
 
-    def torques(self, B: Array, C: Array) -> Array:
-        """Inverse-dynamics joint torques (N m) on the time grid, (..., T, 7)."""
-        with jax.default_matmul_precision(self.precision):
-            return self._torque(*self.joint_states(B, C))
+    def joint_states(
+        self, B: Array, C: Array, move: Move | None = None
+    ) -> tuple[Array, Array, Array]:
+        """q (rad), qd (rad/s), qdd (rad/s^2) on the time grid, each (..., T, 7).
 
-    def report(self, B: Array, C: Array, *, gradient: bool = False) -> EnergyReport:
-        """Energy, per-joint energy, peaks, arrival errors and constraint flags (pure, any shape).
-
-        ``gradient=True``: the time blocking chosen for differentiation (``grad_time_block``);
-        the numbers are the same either way (to rounding).
+        ``move``: a traced :class:`Move` (default: the evaluator's task, as constants).
         """
         B, C = self._cast(B, C)
-        time_blocks = self._grad_time_blocks if gradient else self._time_blocks
-        measure = jnp.abs if self.energy_measure == "abs" else lambda p: jnp.maximum(p, 0.0)
+        if move is None:
+            return trajectory.joint_states(B, C, self._t, self._start, self._end)
+        s = jnp.asarray(np.linspace(0.0, 1.0, self.task.n_samples), self._jdtype)
+        t = s * jnp.asarray(move.t_final_s, self._jdtype)[..., None]
+        return trajectory.joint_states(B, C, t, move.start_deg, move.end_deg)
 
-        def point(t: Array) -> tuple[Array, Array, Array]:
-            q, qd, qdd = trajectory.joint_states(B, C, t, self._start, self._end)
-            tau = self._torque(q, qd, qdd)
-            return measure(tau * qd), tau, qd
-
+    def torques(self, B: Array, C: Array, move: Move | None = None) -> Array:
+        """Inverse-dynamics joint torques (N m) on the time grid, (..., T, 7)."""
         with jax.default_matmul_precision(self.precision):
-            if time_blocks is None:
-                power, tau, qd = point(self._t)
-                per_joint = trapezoid(power, self._dt)
-                peak_tau = jnp.max(jnp.abs(tau), axis=-2)
-                peak_qd = jnp.max(jnp.abs(qd), axis=-2)
-            else:
-                batch = jnp.broadcast_shapes(B.shape, C.shape)[:-1]
-                per_joint, peak_tau, peak_qd = timeloop.reduce_over_time(
-                    point, *time_blocks, batch, self._jdtype
-                )
-        arrival = trajectory.arrival_error_deg(B, C, self.task.t_final_s, self._start, self._end)
-        return EnergyReport(
-            energy_J=jnp.sum(per_joint, axis=-1),
-            energy_per_joint_J=per_joint,
-            peak_abs_torque_Nm=peak_tau,
-            peak_abs_velocity_rad_s=peak_qd,
-            arrival_error_deg=arrival,
-            torque_limit_ok=jnp.all(peak_tau <= self._torque_limit, axis=-1),
-            velocity_limit_ok=jnp.all(peak_qd <= self._velocity_limit, axis=-1),
-            arrival_ok=jnp.all(arrival <= params.ARRIVAL_TOLERANCE_DEG, axis=-1),
+            return self._torque(*self.joint_states(B, C, move))
+
+    def report(
+        self, B: Array, C: Array, move: Move | None = None, *, gradient: bool = False
+    ) -> EnergyReport:
+        """:func:`energy_report` with this evaluator's model and numerics (pure, any shape).
+
+        ``move``: a traced :class:`Move` (default: the evaluator's task). ``gradient=True``: the
+        time blocking chosen for differentiation (``grad_time_block``); the numbers are the same
+        either way (to rounding).
+        """
+        B, C = self._cast(B, C)
+        block = self.grad_time_block if gradient else self.time_block
+        return energy_report(
+            B,
+            C,
+            self.task if move is None else move,
+            torque=self._torque,
+            n_samples=self.task.n_samples,
+            energy_measure=self.energy_measure,
+            time_block=None if block >= self.task.n_samples else block,
+            precision=self.precision,
         )
 
-    def energy(self, B: Array, C: Array, *, gradient: bool = False) -> Array:
-        """Total energy (J), (...); ``gradient``: as in :meth:`report`."""
-        return self.report(B, C, gradient=gradient).energy_J
+    def energy(
+        self, B: Array, C: Array, move: Move | None = None, *, gradient: bool = False
+    ) -> Array:
+        """Total energy (J), (...); ``move`` and ``gradient``: as in :meth:`report`."""
+        return self.report(B, C, move, gradient=gradient).energy_J
+
+    def objective(
+        self,
+        B: Array,
+        C: Array,
+        move: Move | None = None,
+        *,
+        penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+        gradient: bool = False,
+    ) -> Array:
+        """The constrained objective (J), (...): energy plus the strict penalty (pure); see
+        :func:`constrained_objective`. For constraints handled by the caller, use
+        ``constraint_vector(ev.report(B, C, move))`` (g <= 0 where feasible)."""
+        report = self.report(B, C, move, gradient=gradient)
+        return constrained_objective(report, penalty_weight_J)
 
     # ---- host-side batch entry points --------------------------------------------------------
 

@@ -87,9 +87,11 @@ JOINT_RANGE_DEG = (  # [T3]
     (-90.0, 115.0),
     (-170.0, 170.0),
 )
-ARRIVAL_TOLERANCE_DEG = (
-    0.5  # [DOC docs/cost-and-constraints.md] every joint within 0.5 deg of its end point at t_f
-)
+# [DOC docs/cost-and-constraints.md] every joint within 0.5 deg of its end point at t_f.
+ARRIVAL_TOLERANCE_DEG = 0.5
+# [DOC docs/cost-and-constraints.md] weight w of the strict preset's exact penalty
+# w * sum_k (v_k + v_k^2) on the normalized violations (J per unit of violation).
+PENALTY_WEIGHT_J = 100.0
 
 # --- The study's task [T3]: theta_i(t) = A_i tanh(B_i t^C_i) + D_i (degrees), A = end - start, D = start.
 START_DEG = (-97.2070, -71.1694, -10.3052, 46.9775, -29.2676, 19.1382, -67.7417)

@@ -32,7 +32,12 @@ import numpy as np
 from jax import Array
 
 from baxter_jax import params
-from baxter_jax.energy import EnergyReport, Evaluator, cpu_compiler_options
+from baxter_jax.energy import (
+    Evaluator,
+    constraint_violations,
+    cpu_compiler_options,
+    penalty,
+)
 from baxter_jax.optim import BoxProblem
 from baxter_jax.util import sharding
 
@@ -48,7 +53,7 @@ __all__ = [
 ]
 
 PRESETS = ("paper", "paper-t5", "strict")
-PENALTY_WEIGHT_J = 100.0
+PENALTY_WEIGHT_J = params.PENALTY_WEIGHT_J
 VARIABLE_NAMES = tuple(f"B_{j}" for j in params.JOINT_NAMES) + tuple(
     f"C_{j}" for j in params.JOINT_NAMES
 )
@@ -98,27 +103,6 @@ def split(x: Array) -> tuple[Array, Array]:
 def join(B: Array, C: Array) -> Array:
     """B (..., 7), C (..., 7) -> x (..., 14)."""
     return jnp.concatenate([jnp.asarray(B), jnp.asarray(C)], axis=-1)
-
-
-def constraint_violations(report: EnergyReport) -> dict[str, Array]:
-    """Normalized violations (...,) of the strict constraints, each >= 0 and 0 iff satisfied."""
-    dt = report.energy_J.dtype
-
-    def excess(peak: Array, limit: tuple[float, ...]) -> Array:
-        return jnp.sum(jnp.maximum(peak / jnp.asarray(limit, dt) - 1.0, 0.0), axis=-1)
-
-    return {
-        "torque": excess(report.peak_abs_torque_Nm, params.TORQUE_LIMIT_NM),
-        "velocity": excess(report.peak_abs_velocity_rad_s, params.VELOCITY_LIMIT_RAD_S),
-        "arrival": excess(
-            report.arrival_error_deg, (params.ARRIVAL_TOLERANCE_DEG,) * params.N_JOINTS
-        ),
-    }
-
-
-def penalty(report: EnergyReport, weight_J: float = PENALTY_WEIGHT_J) -> Array:
-    """Strict penalty ``w * sum_k (v_k + v_k**2)`` in J, (...); 0 on feasible points."""
-    return weight_J * sum(v + v * v for v in constraint_violations(report).values())
 
 
 def objective(

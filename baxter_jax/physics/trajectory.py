@@ -26,13 +26,14 @@ def joint_states(
 ) -> tuple[Array, Array, Array]:
     """Joint angle, velocity and acceleration of the S-curves at times t.
 
-    B, C: (..., 7); t: (T,) in s; start_deg, end_deg: (7,) in degrees.
-    Returns q (rad), qd (rad/s), qdd (rad/s^2), each (..., T, 7).
+    B, C: (..., 7); t: (T,) or (..., T) in s; start_deg, end_deg: (7,) or (..., 7) in degrees;
+    the leading shapes broadcast. Returns q (rad), qd (rad/s), qdd (rad/s^2), each (..., T, 7).
     """
     B = B[..., None, :]
     C = C[..., None, :]
-    t = t[:, None]
-    A = (end_deg - start_deg) * DEG
+    t = jnp.asarray(t)[..., :, None]
+    start_deg = jnp.asarray(start_deg)[..., None, :]
+    A = (jnp.asarray(end_deg)[..., None, :] - start_deg) * DEG
     t_cm2 = _safe_pow(t, C - 2.0)  # t^(C-2); t^(C-1) and t^C follow by multiplying by t
     u = B * t_cm2 * t * t
     du = B * C * t_cm2 * t
@@ -46,7 +47,12 @@ def joint_states(
 
 
 def arrival_error_deg(
-    B: Array, C: Array, t_final: float, start_deg: Array, end_deg: Array
+    B: Array, C: Array, t_final: float | Array, start_deg: Array, end_deg: Array
 ) -> Array:
-    """|theta_i(t_f) - end_i| = |A_i| (1 - tanh(B_i t_f^C_i)) in degrees, (..., 7)."""
+    """|theta_i(t_f) - end_i| = |A_i| (1 - tanh(B_i t_f^C_i)) in degrees, (..., 7).
+
+    t_final: a number or an array (...) in s; start_deg, end_deg: (7,) or (..., 7) in degrees.
+    """
+    if not isinstance(t_final, (int, float)):
+        t_final = jnp.asarray(t_final)[..., None]
     return jnp.abs(end_deg - start_deg) * (1.0 - jnp.tanh(B * t_final**C))
