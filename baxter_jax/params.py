@@ -185,3 +185,30 @@ def box_bounds(preset: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
             PAPER_T5_C_BOX[1] * ones,
         )
     raise ValueError(f"unknown preset {preset!r}; expected one of 'paper', 'paper-t5', 'strict'")
+
+# --- Simulated experiment (the study's Section 3): Baxter's joint PD position loop in MuJoCo.
+# Gains of Rethink Robotics' own simulator, baxter_simulator,
+# baxter_sim_hardware/config/baxter_sim_controllers.yaml, left-arm position controller, S0 ... W2
+# (its I gain of 0.01 is left out).
+PD_KP_NM_RAD = (200.0, 800.0, 300.0, 500.0, 200.0, 100.0, 100.0)
+PD_KD_NM_S_RAD = (5.0, 10.0, 0.1, 0.1, 0.1, 0.1, 0.1)
+SIM_TIMESTEP_S = 0.001  # physics step; MuJoCo's Euler integrator
+REFERENCE_HOLD_HZ = 100.0  # optional zero-order hold of the reference, the exported CSV's rate
+# Hand: a massless collision box standing in for Baxter's electric gripper, from the URDF hand frame
+# (0.165 m before the end-effector site, see LINK_COM_M) to the finger tips at the site; half sizes
+# along frame-7 x, y, z. The finger span (0.1 m along y) is an estimate of the parallel gripper.
+HAND_HALF_SIZE_M = (0.02, 0.05, 0.0825)
+# Target object: a light cube on a box-shaped stand (MJX has no box-cylinder collision).
+OBJECT_HALF_SIZE_M = 0.03  # 6 cm cube
+OBJECT_MASS_KG = 0.1
+STAND_HALF_WIDTH_M = 0.05  # 10 cm square stand top
+FLOOR_HEIGHT_M = -0.9  # the arm model's floor plane, below the pedestal top (z0 = 0)
+# Placement rule (docs/simulation.md): gap between hand and cube at the goal pose, along the gripper's
+# approach axis; the default and the sweep.
+OBJECT_CLEARANCE_M = 0.02
+CLEARANCE_SWEEP_M = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05)
+# The study's experiment: its GS optimum measured on the robot, next to STUDY_GS_ENERGY_J in theory
+# (Eq. 23); its nominal hits the target object at about 7 s; Fig. 10's snapshot times.
+STUDY_EQ23_MEASURED_ENERGY_J = 23.7224
+STUDY_CONTACT_TIME_S = 7.0
+STUDY_SNAPSHOT_TIMES_S = (2.0, 5.0, 6.0, 7.0)
