@@ -269,7 +269,9 @@ class MjxRollout:
     floor: the object only matters for the collision verdict, which the C loop measures). `__call__`
     takes B, C (n, 7) and returns numpy arrays: measured_energy_J (n,), energy_per_joint_J (n, 7),
     max_tracking_error_rad (n, 7), final_error_rad (n, 7), saturated_steps (n, 7), peak_abs_torque_Nm
-    (n, 7). Candidates run in jitted chunks of `chunk_size` (the last padded), so memory is bounded
+    (n, 7), and with `record_q` the joint angles q_rad (n, N + 1, 7) (a check of the physics, which
+    stacks every step: for short runs only). `compiler_options` go to `jax.jit` (on XLA:CPU, MJX wants
+    fusion off: `energy.cpu_compiler_options('mjx')`). Candidates run in jitted chunks of `chunk_size` (the last padded), so memory is bounded
     by chunk x state, independent of the number of steps.
     """
 
@@ -287,12 +289,14 @@ class MjxRollout:
         chunk_size: int = 256,
         arm: ArmParams | None = None,
         compiler_options: dict[str, str] | None = None,
+        record_q: bool = False,
     ) -> None:
         check_controller(controller)
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             raise ValueError("a float64 MJX rollout needs jax_enable_x64")
         gains = gains or Gains()
         self.controller, self.dtype, self.chunk_size = controller, dtype, int(chunk_size)
+        self.record_q = record_q
         self.n_steps = n_steps(t_final_s, dt)
         self.t_final_s, self.dt = t_final_s, dt
         hold = hold_steps(dt, hold_hz)
@@ -335,14 +339,15 @@ class MjxRollout:
                     n_sat + sat.astype(jnp.int32),
                     jnp.maximum(peak, jnp.abs(tau)),
                 )
-                return carry, None
+                return carry, (q if record_q else None)
 
             q0 = ref(B, C, jnp.asarray(0))[0]
             init = (q0, zeros, zeros, zeros, jnp.zeros(params.N_JOINTS, jnp.int32), zeros)
             steps = jnp.arange(self.n_steps)
-            (q, _, energy, max_err, n_sat, peak), _ = jax.lax.scan(body, init, steps)
+            (q, _, energy, max_err, n_sat, peak), qs = jax.lax.scan(body, init, steps)
             final = jnp.abs(q - ref(B, C, jnp.asarray(self.n_steps))[0])
-            return energy, jnp.maximum(max_err, final), final, n_sat, peak
+            out = (energy, jnp.maximum(max_err, final), final, n_sat, peak)
+            return out + ((jnp.concatenate([qs, q[None]]),) if record_q else ())
 
         self._chunk = jax.jit(jax.vmap(single), compiler_options=compiler_options)
 
@@ -365,7 +370,7 @@ class MjxRollout:
             "final_error_rad",
             "saturated_steps",
             "peak_abs_torque_Nm",
-        )
+        ) + (("q_rad",) if self.record_q else ())
         out = {k: np.concatenate([np.asarray(p[i]) for p in parts])[:n] for i, k in enumerate(names)}
         out["measured_energy_J"] = out["energy_per_joint_J"].sum(axis=-1)
         return out

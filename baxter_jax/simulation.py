@@ -1,0 +1,578 @@
+"""The study's experiment in simulation: closed-loop runs, collision verdicts, the nominal's origin.
+
+- `simulate`: one trajectory under Baxter's PD loop in C MuJoCo -> plain JSON-able measurements.
+- `clearance_sweep`: the collision verdict of each coefficient set at every object clearance.
+- `fit_nominal`: a rate-limited position step executed by the PD loop, fitted with A tanh(B t^C) + D
+  per joint (where the study says its nominal came from), next to Table 4.
+- `mjx_rollout`: the batched MJX closed loop with the right compiler options for the device.
+- `experiment_stage` / `report_section`: the nominal, Table 5 and given optima, as a record and as
+  Markdown (the Eq. 23 analogue, the collision table with the clearance sweep, the figures).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+import scipy.signal
+
+from . import control, params, scene
+from .control import Gains, Rollout
+from .energy import Evaluator, Task, cpu_compiler_options, validate_coefficients
+from .params import ArmParams
+
+# Zero-phase 4th-order Butterworth low-pass on the executed joint velocities before differentiating
+# twice for the jerk: it removes the step-to-step noise of the Euler integration but keeps the wrists'
+# lightly damped PD ringing (about 20 Hz with Kd = 0.1, damping ratio ~0.06), which is real motion.
+JERK_FILTER_HZ = 50.0
+STUDY_SETS = ("nominal", "paper-ga", "paper-gs")
+
+
+@functools.lru_cache(maxsize=8)
+def _evaluator(task: Task, arm: ArmParams | None) -> Evaluator:
+    with jax.enable_x64(True):
+        return Evaluator(task, arm, backend="rnea", dtype="float64")
+
+
+def model_energy_J(B, C, task: Task, arm: ArmParams | None = None) -> float:
+    """The model's inverse-dynamics energy (J) of one set on `task`'s grid (rnea, float64)."""
+    with jax.enable_x64(True):
+        report = _evaluator(task, arm).evaluate(np.asarray(B)[None], np.asarray(C)[None])
+        return float(report.energy_J[0])
+
+
+def peak_jerk_rad_s3(qd_rad_s: np.ndarray, dt: float) -> np.ndarray:
+    """Peak |jerk| (rad/s^3) per joint, (7,), of sampled velocities (T, 7) low-passed at JERK_FILTER_HZ."""
+    cutoff = min(JERK_FILTER_HZ, 0.4 / dt)  # below Nyquist for coarse steps
+    b, a = scipy.signal.butter(4, cutoff, fs=1.0 / dt)
+    smooth = scipy.signal.filtfilt(b, a, qd_rad_s, axis=0)
+    jerk = np.gradient(np.gradient(smooth, dt, axis=0), dt, axis=0)
+    return np.max(np.abs(jerk), axis=0)
+
+
+def measurements(r: Rollout) -> dict[str, Any]:
+    """Measured energy, tracking, saturation, jerk and the object's verdict of a rollout (JSON-able)."""
+    power = r.tau_Nm * r.qd_rad_s[:-1]
+    per_joint = np.sum(np.abs(power), axis=0) * r.dt
+    err = np.abs(r.q_rad - r.q_ref_rad)
+    out: dict[str, Any] = {
+        "measured_energy_J": float(per_joint.sum()),
+        "measured_energy_per_joint_J": per_joint.tolist(),
+        "max_tracking_error_deg": np.degrees(err.max(axis=0)).tolist(),
+        "final_error_deg": np.degrees(err[-1]).tolist(),
+        "saturated_steps": int(r.saturated.any(axis=1).sum()),
+        "saturated_steps_per_joint": r.saturated.sum(axis=0).tolist(),
+        "peak_abs_torque_Nm": np.max(np.abs(r.tau_Nm), axis=0).tolist(),
+        "peak_abs_power_W": np.max(np.abs(power), axis=0).tolist(),
+        "peak_jerk_rad_s3": peak_jerk_rad_s3(r.qd_rad_s, r.dt).tolist(),
+        "reference_peak_jerk_rad_s3": np.max(
+            np.abs(np.gradient(r.qdd_ref_rad_s2, r.dt, axis=0)), axis=0
+        ).tolist(),
+    }
+    if r.object_qpos is None:
+        out["collision"] = None
+        return out
+    touching = np.nonzero(r.contact_force_N > 0)[0]
+    out["collision"] = {
+        "first_contact_s": float(r.t_s[touching[0]]) if touching.size else None,
+        "contact_steps": int(touching.size),
+        "peak_contact_force_N": float(r.contact_force_N.max()),
+        "object_displacement_m": float(np.linalg.norm(r.object_qpos[-1, :3] - r.object_qpos[0, :3])),
+        "min_hand_clearance_m": float(r.hand_gap_m.min()),
+    }
+    return out
+
+
+def simulate_rollout(
+    B,
+    C,
+    *,
+    controller: str = control.DEFAULT_CONTROLLER,
+    dt: float = params.SIM_TIMESTEP_S,
+    task: Task | None = None,
+    clearance_m: float = params.OBJECT_CLEARANCE_M,
+    with_object: bool = True,
+    hold_hz: float | None = None,
+    gains: Gains | None = None,
+    arm: ArmParams | None = None,
+    reference_override: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[dict[str, Any], Rollout]:
+    """`simulate`'s result and the per-step `Rollout` behind it (for figures and renders)."""
+    B, C = validate_coefficients(B, C)
+    task = task or Task()
+    mj = scene.scene_model(arm, clearance_m=clearance_m, with_object=with_object)
+    mj.opt.timestep = dt
+    r = control.rollout_c(
+        mj,
+        B,
+        C,
+        controller=controller,
+        gains=gains,
+        start_deg=task.start_deg,
+        end_deg=task.end_deg,
+        t_final_s=task.t_final_s,
+        hold_hz=hold_hz,
+        arm=arm,
+        reference_override=reference_override,
+    )
+    model_J = model_energy_J(B, C, task, arm)
+    step_task = Task(task.start_deg, task.end_deg, task.t_final_s, r.t_s.size + 1)
+    model_step_J = model_energy_J(B, C, step_task, arm)
+    meas = measurements(r)
+    result = {
+        "controller": controller,
+        "dt_s": dt,
+        "hold_hz": hold_hz,
+        "t_final_s": task.t_final_s,
+        "B": B.tolist(),
+        "C": C.tolist(),
+        "clearance_m": clearance_m if with_object else None,
+        "gains": {"kp_Nm_rad": list((gains or Gains()).kp), "kd_Nm_s_rad": list((gains or Gains()).kd)},
+        "model_energy_J": model_J,
+        "model_energy_step_grid_J": model_step_J,
+        **meas,
+        "energy_difference_percent": 100.0 * (meas["measured_energy_J"] / model_step_J - 1.0),
+    }
+    return result, r
+
+
+def simulate(B, C, **kwargs) -> dict[str, Any]:
+    """Run B, C (7,) in closed loop in C MuJoCo and measure it; plain JSON-able values.
+
+    Keywords (see `simulate_rollout`): controller ('pd', 'pd-gravity' default, 'pd-feedforward'),
+    dt (s), task (`energy.Task`), clearance_m (the object's gap at the goal pose), with_object,
+    hold_hz (None: the reference at every step), gains, arm. `model_energy_J` is the model's
+    energy on the task's grid; `energy_difference_percent` compares the measured energy with the model
+    on the physics step grid (`model_energy_step_grid_J`), so it isolates the closed loop from the
+    quadrature.
+    """
+    return simulate_rollout(B, C, **kwargs)[0]
+
+
+def clearance_sweep(
+    sets: Mapping[str, tuple[Any, Any]],
+    clearances_m: Sequence[float] = params.CLEARANCE_SWEEP_M,
+    **kwargs,
+) -> dict[str, list[dict[str, Any]]]:
+    """The collision verdict of every named set at every clearance: {name: [collision per clearance]}.
+
+    Each entry: clearance_m plus `measurements`' collision fields. kwargs go to `simulate`.
+    """
+    out: dict[str, list[dict[str, Any]]] = {name: [] for name in sets}
+    for c in clearances_m:
+        for name, (B, C) in sets.items():
+            res = simulate(B, C, clearance_m=float(c), **kwargs)
+            out[name].append({"clearance_m": float(c), **res["collision"]})
+    return out
+
+
+def _s_curve_deg(t: np.ndarray, A: float, B: float, C: float, D: float) -> np.ndarray:
+    return A * np.tanh(B * t**C) + D
+
+
+def _arrival_s(t: np.ndarray, y_deg: np.ndarray, end_deg: float) -> float | None:
+    """First time after which the angle stays within ARRIVAL_TOLERANCE_DEG of its end (None: never)."""
+    outside = np.nonzero(np.abs(y_deg - end_deg) > params.ARRIVAL_TOLERANCE_DEG)[0]
+    if outside.size == 0:
+        return float(t[0])
+    return float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else None
+
+
+def rate_limited_target(task: Task, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A position target stepping from start to end, rate-limited at the velocity limits.
+
+    q (N + 1, 7) rad on the physics grid; the command carries no velocity or acceleration (zeros), as
+    a position command does.
+    """
+    t = np.arange(control.n_steps(task.t_final_s, dt) + 1) * dt
+    start, end = np.radians(task.start_deg), np.radians(task.end_deg)
+    travel = np.minimum(np.abs(end - start), np.asarray(params.VELOCITY_LIMIT_RAD_S) * t[:, None])
+    q = start + np.sign(end - start) * travel
+    return q, np.zeros_like(q), np.zeros_like(q)
+
+
+def fit_nominal(
+    *,
+    controller: str = control.DEFAULT_CONTROLLER,
+    dt: float = params.SIM_TIMESTEP_S,
+    task: Task | None = None,
+    gains: Gains | None = None,
+) -> dict[str, Any]:
+    """Execute a rate-limited position step with the PD loop and fit A tanh(B t^C) + D per joint.
+
+    Least squares (scipy) on the executed angles in degrees, sampled on the task's grid; B > 0,
+    C in [1, 10]. Returns per joint the fitted A, B, C, D, the RMS and peak residual (deg), and
+    Table 4's nominal B, C beside them.
+    """
+    task = task or Task()
+    target = rate_limited_target(task, dt)
+    _, r = simulate_rollout(
+        params.NOMINAL_B,
+        params.NOMINAL_C,
+        controller=controller,
+        dt=dt,
+        task=task,
+        with_object=False,
+        gains=gains,
+        reference_override=target,
+    )
+    every = max(1, round((task.t_final_s / (task.n_samples - 1)) / dt))
+    t = np.arange(r.q_rad.shape[0])[::every] * dt
+    q_deg = np.degrees(r.q_rad[::every])
+    joints = []
+    for j, name in enumerate(params.JOINT_NAMES):
+        y = q_deg[:, j]
+        A0, D0 = task.end_deg[j] - task.start_deg[j], task.start_deg[j]
+        best = None
+        for B0, C0 in ((params.NOMINAL_B[j], params.NOMINAL_C[j]), (1.0, 2.0), (0.3, 1.5)):
+            fit = scipy.optimize.least_squares(
+                lambda x: _s_curve_deg(t, *x) - y,
+                x0=(A0, B0, C0, D0),
+                bounds=((-np.inf, 1e-9, 1.0, -np.inf), (np.inf, np.inf, 10.0, np.inf)),
+                x_scale="jac",
+            )
+            if best is None or fit.cost < best.cost:
+                best = fit
+        A, B, C, D = (float(v) for v in best.x)
+        res = best.fun
+        nominal_deg = _s_curve_deg(t, A0, params.NOMINAL_B[j], params.NOMINAL_C[j], D0)
+        joints.append(
+            {
+                "joint": name.upper(),
+                "A_deg": A,
+                "B": B,
+                "C": C,
+                "D_deg": D,
+                "rms_residual_deg": float(np.sqrt(np.mean(res**2))),
+                "max_residual_deg": float(np.max(np.abs(res))),
+                "table4_B": params.NOMINAL_B[j],
+                "table4_C": params.NOMINAL_C[j],
+                "executed_arrival_s": _arrival_s(t, y, task.end_deg[j]),
+                "table4_arrival_s": _arrival_s(t, nominal_deg, task.end_deg[j]),
+            }
+        )
+    return {
+        "controller": controller,
+        "dt_s": dt,
+        "velocity_limit_rad_s": list(params.VELOCITY_LIMIT_RAD_S),
+        "joints": joints,
+    }
+
+
+def mjx_rollout(dtype=jnp.float32, **kwargs) -> control.MjxRollout:
+    """A batched MJX closed-loop evaluator with the device's MJX compiler options (see MjxRollout)."""
+    return control.MjxRollout(dtype=dtype, compiler_options=cpu_compiler_options("mjx"), **kwargs)
+
+
+# ---- results files ------------------------------------------------------------------------------
+
+
+def strict_json(obj: Any) -> tuple[Any, bool]:
+    """obj with every non-finite float replaced by None, and whether any was replaced."""
+    found = False
+
+    def clean(x: Any) -> Any:
+        nonlocal found
+        if isinstance(x, float) and not math.isfinite(x):
+            found = True
+            return None
+        if isinstance(x, Mapping):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    return clean(obj), found
+
+
+def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
+    """Write strict JSON atomically (temp file + os.replace); non-finite floats become null and the
+    record gets `"non_finite_replaced": true`."""
+    path = Path(path)
+    clean, found = strict_json(obj)
+    if found and isinstance(clean, dict):
+        clean["non_finite_replaced"] = True
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(clean, fh, indent=1, allow_nan=False)
+        fh.write("\n")
+    os.replace(tmp, path)
+    return path
+
+
+def new_results_dir(out_dir: str | os.PathLike[str]) -> Path:
+    """Create `out_dir` (or accept an empty one); refuse a folder that already holds files."""
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(
+            f"{out} already exists and is not an empty folder: choose a new results folder"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+# ---- the experiment stage -----------------------------------------------------------------------
+
+# What figures need from the stage: {label: (result, rollout)} of the default controller's runs, the
+# name of the optimum shown against the nominal, and the folder; returns {figure: relative path}.
+FigureWriter = Callable[[Path, Mapping[str, tuple[dict[str, Any], Rollout]], str], dict[str, str]]
+
+
+def experiment_stage(
+    out_dir: str | os.PathLike[str],
+    sets: Mapping[str, tuple[Any, Any]] | None = None,
+    *,
+    controllers: Sequence[str] = control.CONTROLLERS,
+    dt: float = params.SIM_TIMESTEP_S,
+    clearances_m: Sequence[float] = params.CLEARANCE_SWEEP_M,
+    task: Task | None = None,
+    figures: FigureWriter | None = None,
+    with_fit: bool = True,
+) -> dict[str, Any]:
+    """Run the nominal, the study's Table 5 sets and `sets` (name -> (B, C)) in closed loop.
+
+    Every set under every controller (energy, tracking, saturation, collision at the default
+    clearance), the clearance sweep under every controller, the nominal fit, and, with
+    `figures` (e.g. `sim_figures.experiment_figures`), the figures and media in `out_dir`. Writes
+    `out_dir/experiment.json` and returns the same JSON-able record.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    task = task or Task()
+    all_sets = {name: params.COEFFICIENT_SETS[name] for name in STUDY_SETS}
+    all_sets.update(sets or {})
+    runs: dict[str, dict[str, Any]] = {}
+    default_runs: dict[str, tuple[dict[str, Any], Rollout]] = {}
+    for name, (B, C) in all_sets.items():
+        runs[name] = {}
+        for ctrl in controllers:
+            res, r = simulate_rollout(B, C, controller=ctrl, dt=dt, task=task)
+            runs[name][ctrl] = res
+            if ctrl == control.DEFAULT_CONTROLLER:
+                default_runs[name] = (res, r)
+    optima = [n for n in all_sets if n != "nominal"]
+    shown = min(optima, key=lambda n: runs[n][controllers[0]]["model_energy_J"]) if optima else "nominal"
+    record: dict[str, Any] = {
+        "task": {"start_deg": list(task.start_deg), "end_deg": list(task.end_deg), "t_final_s": task.t_final_s},
+        "dt_s": dt,
+        "controllers": list(controllers),
+        "default_controller": control.DEFAULT_CONTROLLER,
+        "object_clearance_m": params.OBJECT_CLEARANCE_M,
+        "runs": runs,
+        "savings": _savings(runs, controllers),
+        "clearance_sweep": {
+            ctrl: clearance_sweep(all_sets, clearances_m, controller=ctrl, dt=dt, task=task)
+            for ctrl in controllers
+        },
+        "shown_optimum": shown,
+    }
+    if with_fit:
+        record["nominal_fit"] = fit_nominal(dt=dt, task=task)
+    if figures is not None and default_runs:
+        record["figures"] = figures(out, default_runs, shown)
+    write_json(out / "experiment.json", record)
+    return record
+
+
+def _savings(runs: Mapping[str, Mapping[str, dict[str, Any]]], controllers) -> dict[str, Any]:
+    """Eq. 23 analogue: saving vs the nominal in theory (model) and in the simulated experiment."""
+    if "nominal" not in runs:
+        return {}
+    out = {}
+    for name, by_ctrl in runs.items():
+        if name == "nominal":
+            continue
+        out[name] = {}
+        for ctrl in controllers:
+            nom, opt = runs["nominal"][ctrl], by_ctrl[ctrl]
+            theory = nom["model_energy_J"] - opt["model_energy_J"]
+            measured = nom["measured_energy_J"] - opt["measured_energy_J"]
+            out[name][ctrl] = {
+                "theory_saving_J": theory,
+                "measured_saving_J": measured,
+                "theory_saving_percent": 100.0 * theory / nom["model_energy_J"],
+                "measured_saving_percent": 100.0 * measured / nom["measured_energy_J"],
+            }
+    return out
+
+
+def _row(cells: Sequence[Any]) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def _contact_cell(col: Mapping[str, Any] | None) -> str:
+    if col is None:
+        return "n/a"
+    if col["first_contact_s"] is None:
+        return "no contact"
+    return (
+        f"hit at {col['first_contact_s']:.2f} s, {col['peak_contact_force_N']:.1f} N, "
+        f"moved {1e3 * col['object_displacement_m']:.1f} mm"
+    )
+
+
+def report_section(record: Mapping[str, Any]) -> str:
+    """The Markdown section of the simulated experiment (report.md), from `experiment_stage`'s record."""
+    ctrl0 = record["default_controller"]
+    ctrls = record["controllers"]
+    lines = [
+        "## The experiment in simulation (MuJoCo as the robot)",
+        "",
+        f"Baxter's joint PD loop (gains of Rethink's baxter_simulator), physics step "
+        f"{1e3 * record['dt_s']:g} ms, Euler, reference sent every step; default controller "
+        f"`{ctrl0}`. The study's robot is replaced by our model: the simulated measurement differs "
+        "from the model only by what the closed loop adds (tracking error, PD and saturation).",
+        "",
+        "### Energy: model vs simulated measurement (study Eq. 23: theory "
+        f"{params.STUDY_GS_ENERGY_J} J vs experiment {params.STUDY_EQ23_MEASURED_ENERGY_J} J)",
+        "",
+        _row(["set", "model E (J)"] + [f"measured E, `{c}` (J)" for c in ctrls]),
+        "|" + "---|" * (2 + len(ctrls)),
+    ]
+    for name, by_ctrl in record["runs"].items():
+        model = by_ctrl[ctrls[0]]["model_energy_J"]
+        cells = [f"{by_ctrl[c]['measured_energy_J']:.4f} ({by_ctrl[c]['energy_difference_percent']:+.3f} %)" for c in ctrls]
+        lines.append(_row([name, f"{model:.4f}"] + cells))
+    lines += [
+        "",
+        "In parentheses: measured vs the model on the physics step grid.",
+        "",
+        "Saving vs the nominal, theory (model) vs simulated experiment:",
+        "",
+        _row(["optimum", "theory (J, %)"] + [f"measured `{c}` (J, %)" for c in ctrls]),
+        "|" + "---|" * (2 + len(ctrls)),
+    ]
+    for name, by_ctrl in record["savings"].items():
+        s0 = by_ctrl[ctrls[0]]
+        cells = [f"{by_ctrl[c]['measured_saving_J']:.4f} ({by_ctrl[c]['measured_saving_percent']:.2f} %)" for c in ctrls]
+        lines.append(_row([name, f"{s0['theory_saving_J']:.4f} ({s0['theory_saving_percent']:.2f} %)"] + cells))
+    lines += ["", "### Tracking under each controller", ""]
+    lines += [_row(["set", "controller", "max tracking error (deg)", "error at t_f (deg)", "saturated steps"]), "|---|---|---|---|---|"]
+    for name, by_ctrl in record["runs"].items():
+        for c in ctrls:
+            r = by_ctrl[c]
+            lines.append(_row([
+                name, c, f"{max(r['max_tracking_error_deg']):.4f}", f"{max(r['final_error_deg']):.4f}", r["saturated_steps"],
+            ]))
+    sweeps = record.get("clearance_sweep") or {}
+    for ctrl, sweep in sweeps.items():
+        clearances = [e["clearance_m"] for e in next(iter(sweep.values()))]
+        lines += [
+            "",
+            f"### Collision with the target object, `{ctrl}` (study: the nominal hits it at about "
+            f"{params.STUDY_CONTACT_TIME_S:g} s, the optimum does not)",
+            "",
+            _row(["set"] + [f"clearance {100 * c:g} cm" for c in clearances]),
+            "|" + "---|" * (1 + len(clearances)),
+        ]
+        for name, entries in sweep.items():
+            lines.append(_row([name] + [_contact_cell(e) for e in entries]))
+        lines += ["", "Smallest hand-object gap over the run (mm; negative: penetration):", ""]
+        lines += [_row(["set"] + [f"{100 * c:g} cm" for c in clearances]), "|" + "---|" * (1 + len(clearances))]
+        for name, entries in sweep.items():
+            lines.append(_row([name] + [f"{1e3 * e['min_hand_clearance_m']:.1f}" for e in entries]))
+    if sweeps:
+        lines += [
+            "",
+            "The object sits on the gripper's approach axis beyond the goal pose; the clearance is its "
+            "gap to the hand at the goal (rule fixed before any run, docs/simulation.md).",
+        ]
+    fit = record.get("nominal_fit")
+    if fit:
+        lines += [
+            "",
+            "### Where the nominal came from: a rate-limited position step, fitted with A tanh(B t^C) + D",
+            "",
+            _row(["joint", "fitted B", "Table 4 B", "fitted C", "Table 4 C", "RMS residual (deg)",
+                  "max residual (deg)", "arrival (s): executed / Table 4"]),
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for j in fit["joints"]:
+            lines.append(_row([
+                j["joint"], f"{j['B']:.4g}", j["table4_B"], f"{j['C']:.4g}", j["table4_C"],
+                f"{j['rms_residual_deg']:.3f}", f"{j['max_residual_deg']:.3f}",
+                f"{_f(j['executed_arrival_s'])} / {_f(j['table4_arrival_s'])}",
+            ]))
+    figs = record.get("figures") or {}
+    if figs:
+        lines += ["", "### Figures", ""]
+        for caption, path in figs.items():
+            lines += [f"![{caption}]({path})", "", f"*{caption}*", ""]
+    lines += ["", "### Where the simulation and the study disagree, and why", ""]
+    lines += _disagreements(record)
+    return "\n".join(lines) + "\n"
+
+
+def _f(x: float | None, digits: int = 2) -> str:
+    return "never" if x is None else f"{x:.{digits}f}"
+
+
+def _disagreements(record: Mapping[str, Any]) -> list[str]:
+    """Named causes of each disagreement, read off the record."""
+    ctrl0 = record["default_controller"]
+    runs = record["runs"]
+    out = []
+    if "nominal" in runs and "paper-gs" in runs:
+        nom, gs = runs["nominal"][ctrl0], runs["paper-gs"][ctrl0]
+        saving = record["savings"]["paper-gs"][ctrl0]
+        out.append(
+            f"- Energy level: Table 5's GS set costs {gs['model_energy_J']:.3f} J in our model "
+            f"(study: {params.STUDY_GS_ENERGY_J} J) and {gs['measured_energy_J']:.3f} J measured under "
+            f"`{ctrl0}`; the nominal {nom['model_energy_J']:.3f} J / {nom['measured_energy_J']:.3f} J. "
+            f"The saving is {saving['theory_saving_percent']:.2f} % in theory and "
+            f"{saving['measured_saving_percent']:.2f} % simulated, against the study's 20.3 %. "
+            "Cause: the model, not the loop: our arm (calibrated spring, URDF COMs, no products of "
+            "inertia) is not the study's unpublished one, so its optimum is elsewhere; theory and "
+            "simulated experiment agree with each other as the study's Eq. 23 does."
+        )
+    default_c = record["object_clearance_m"]
+    for ctrl, sweep in record.get("clearance_sweep", {}).items():
+        at_default = {
+            n: next((e for e in es if e["clearance_m"] == default_c), None) for n, es in sweep.items()
+        }
+        verdicts = ", ".join(
+            f"{n} {'hits at %.2f s' % e['first_contact_s'] if e['first_contact_s'] is not None else 'no contact'}"
+            for n, e in at_default.items()
+            if e is not None
+        )
+        hit_counts = ", ".join(
+            f"{n} {sum(e['first_contact_s'] is not None for e in es)}/{len(es)}"
+            for n, es in sweep.items()
+        )
+        out.append(
+            f"- Collision under `{ctrl}` at the default {100 * default_c:g} cm: {verdicts}; "
+            f"clearances with contact: {hit_counts}."
+        )
+    if record.get("clearance_sweep"):
+        out.append(
+            "  Cause of any difference to the study: the object's place is unpublished, and ours, on "
+            "the approach axis beyond the goal, is reached only by a hand that passes the goal pose "
+            "(sag without gravity compensation, overshoot); a loop that tracks the S-curve closely "
+            "never gets there. The study's robot moved jerkily (joint friction, backlash and the "
+            "series-elastic actuators of the real arm are not in the model)."
+        )
+    fit = record.get("nominal_fit")
+    if fit:
+        ex = [j["executed_arrival_s"] for j in fit["joints"] if j["executed_arrival_s"] is not None]
+        t4 = [j["table4_arrival_s"] for j in fit["joints"] if j["table4_arrival_s"] is not None]
+        worst = max(j["max_residual_deg"] for j in fit["joints"])
+        out.append(
+            f"- Nominal fit: the rate-limited step executed by the loop arrives within "
+            f"{params.ARRIVAL_TOLERANCE_DEG} deg after {min(ex, default=float('nan')):.2f}-"
+            f"{max(ex, default=float('nan')):.2f} s, "
+            f"Table 4's S-curves after {min(t4, default=float('nan')):.2f}-"
+            f"{max(t4, default=float('nan')):.2f} s, and the fit leaves residuals up to {worst:.1f} deg "
+            "(a rate-limited ramp is not an S-curve). Cause: the study's commands to its PD loop were "
+            "slower than the velocity limits, and it does not say how; Table 4 cannot be recovered "
+            "from the limits alone."
+        )
+    return out
