@@ -17,7 +17,7 @@ from .dynamics import BACKENDS
 EXIT_USAGE = 2
 # Subcommands that live in their own module: each has add_parser(subparsers, common) and
 # run(args) -> int; `common(parser)` adds the shared --device/--x64 options.
-COMMAND_MODULES: tuple[str, ...] = ("sensitivity_cli", "optimize", "stepsize")
+COMMAND_MODULES: tuple[str, ...] = ("sensitivity_cli", "optimize", "stepsize", "simulate_cli")
 
 
 def _seven_floats(text: str) -> tuple[float, ...]:

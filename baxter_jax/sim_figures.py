@@ -39,6 +39,8 @@ CAMERA_LOOKAT_M = (0.1, -0.1, 0.1)
 CAMERA_DISTANCE_M = 2.1
 CAMERA_AZIMUTH_DEG = -20.0
 CAMERA_ELEVATION_DEG = -25.0
+HEADLIGHT_AMBIENT = (0.35, 0.35, 0.35)  # brighter than MuJoCo's default: the scene has one top light
+HEADLIGHT_DIFFUSE = (0.6, 0.6, 0.6)
 GIF_FRAME_S = 0.1  # one GIF frame per 0.1 s of motion, played in real time
 
 
@@ -115,6 +117,8 @@ class PoseRenderer:
     def __init__(self, mj: mujoco.MjModel, width: int = 640, height: int = 480) -> None:
         mj.vis.global_.offwidth = max(mj.vis.global_.offwidth, width)
         mj.vis.global_.offheight = max(mj.vis.global_.offheight, height)
+        mj.vis.headlight.ambient[:] = HEADLIGHT_AMBIENT
+        mj.vis.headlight.diffuse[:] = HEADLIGHT_DIFFUSE
         self.model, self.width, self.height = mj, width, height
         self._ctx = _gl_context(width, height)
         self._ctx.make_current()
