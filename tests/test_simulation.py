@@ -1,0 +1,251 @@
+"""The simulated experiment: scene, control laws, closed-loop rollouts, MJX vs C, renders, CLI.
+
+References are independent of the code under test: C MuJoCo (mj_step, mj_geomDistance, the
+compiled arm model), the model's inverse-dynamics energy (Evaluator), analytic control laws.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless renders (sim_figures defaults to EGL anyway)
+
+import contextlib
+import io
+import json
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from baxter_jax import cli, control, model, params, scene, simulation
+from baxter_jax.energy import Evaluator, Task
+
+from conftest import rel_err
+
+
+@pytest.fixture(scope="module")
+def scene_mj():
+    return scene.scene_model()
+
+
+def _model_energy(B, C, n_samples: int) -> float:
+    ev = Evaluator(Task(n_samples=n_samples), backend="rnea", dtype="float64")
+    return float(ev.evaluate(np.asarray(B)[None], np.asarray(C)[None]).energy_J[0])
+
+
+# ---- scene --------------------------------------------------------------------------------------
+
+
+def test_scene_asset_equals_generator():
+    assert scene.ASSET_PATH.read_text() == scene.scene_xml()
+
+
+def test_scene_motors_contacts_and_inertia(scene_mj):
+    m = scene_mj
+    assert m.nu == params.N_JOINTS
+    for j, limit in enumerate(params.TORQUE_LIMIT_NM):
+        assert m.actuator_trntype[j] == mujoco.mjtTrn.mjTRN_JOINT
+        assert m.actuator(j).trnid[0] == m.joint(params.JOINT_NAMES[j]).id
+        np.testing.assert_array_equal(m.actuator_ctrlrange[j], (-limit, limit))
+        np.testing.assert_array_equal(m.actuator_forcerange[j], (-limit, limit))
+    assert not m.jnt_limited.any()
+    assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)  # pairs only
+    pairs = {frozenset((m.geom(int(a)).name, m.geom(int(b)).name)) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    assert pairs == {frozenset(p) for p in (("hand", "object"), ("object", "stand"), ("object", "floor"))}
+    arm = model.mj_model()
+    n = arm.nbody
+    np.testing.assert_array_equal(m.body_mass[:n], arm.body_mass)  # the massless hand adds nothing
+    np.testing.assert_array_equal(m.body_inertia[:n], arm.body_inertia)
+    assert m.body_mass[n] == pytest.approx(params.OBJECT_MASS_KG)
+
+
+def test_placement_gap_at_goal_is_the_clearance():
+    for clearance in (0.0, 0.03):
+        m = scene.scene_model(clearance_m=clearance)
+        d = mujoco.MjData(m)
+        d.qpos[: params.N_JOINTS] = np.radians(params.END_DEG)
+        mujoco.mj_kinematics(m, d)
+        fromto = np.zeros(6)
+        gap = mujoco.mj_geomDistance(m, d, m.geom("hand").id, m.geom("object").id, 1.0, fromto)
+        assert gap == pytest.approx(clearance, abs=2e-6)  # the place is rounded to 1 um
+
+
+# ---- control laws -------------------------------------------------------------------------------
+
+
+def test_control_laws_numpy_and_jax_agree_with_the_formula(rng):
+    q, qd, qr, qdr, g = (rng.normal(size=7) for _ in range(5))
+    kp, kd = np.asarray(params.PD_KP_NM_RAD), np.asarray(params.PD_KD_NM_S_RAD)
+    limit = np.asarray(params.TORQUE_LIMIT_NM)
+    expected = {"pd": kp * (qr - q) + kd * (qdr - qd)}
+    expected["pd-gravity"] = expected["pd-feedforward"] = expected["pd"] + g
+    for mode in control.CONTROLLERS:
+        tau, sat = control.control_torque(mode, q, qd, qr, qdr, kp, kd, g, limit)
+        np.testing.assert_allclose(tau, np.clip(expected[mode], -limit, limit), rtol=1e-14)
+        np.testing.assert_array_equal(sat, np.abs(expected[mode]) > limit)
+        tau_j, sat_j = control.control_torque(
+            mode, *(jnp.asarray(x) for x in (q, qd, qr, qdr, kp, kd, g, limit))
+        )
+        np.testing.assert_allclose(np.asarray(tau_j), tau, rtol=1e-14)
+        np.testing.assert_array_equal(np.asarray(sat_j), sat)
+
+
+def test_reference_hold_is_piecewise_constant():
+    B, C = params.COEFFICIENT_SETS["nominal"]
+    t, q, _, _ = control.step_references(B, C, params.START_DEG, params.END_DEG, 1.0, 1e-3, 100.0)
+    np.testing.assert_array_equal(q[10:20], np.repeat(q[10:11], 10, axis=0))
+    assert not np.array_equal(q[19], q[20])
+    with pytest.raises(ValueError, match="whole steps"):
+        control.hold_steps(1e-3, 300.0)
+
+
+# ---- closed loop --------------------------------------------------------------------------------
+
+
+def test_feedforward_tracks_and_its_energy_is_the_models():
+    """pd-feedforward: <= 1e-3 deg tracking, energy within 0.01 % of the model's, shrinking with dt."""
+    B, C = params.COEFFICIENT_SETS["nominal"]
+    mj = scene.scene_model(with_object=False)
+    diffs = {}
+    for dt in (4e-3, 2e-3, 1e-3):
+        mj.opt.timestep = dt
+        r = control.rollout_c(mj, B, C, controller="pd-feedforward")
+        measured_J = np.sum(np.abs(r.tau_Nm * r.qd_rad_s[:-1])) * dt
+        model_J = _model_energy(B, C, round(params.T_FINAL_S / dt) + 1)
+        diffs[dt] = abs(measured_J / model_J - 1.0)
+        if dt == 1e-3:
+            assert np.degrees(np.abs(r.q_rad - r.q_ref_rad)).max() <= 1e-3
+            assert diffs[dt] <= 1e-4
+    assert diffs[4e-3] > diffs[2e-3] > diffs[1e-3]
+
+
+def test_torque_saturation_is_respected():
+    """A move far faster than the arm allows saturates, and the applied torque never exceeds the limit."""
+    mj = scene.scene_model(with_object=False)
+    B, C = np.full(7, 3.0), np.full(7, 3.0)
+    r = control.rollout_c(mj, B, C, controller="pd-gravity", t_final_s=1.0)
+    limit = np.asarray(params.TORQUE_LIMIT_NM)
+    assert r.saturated.any()
+    assert np.all(np.abs(r.tau_Nm) <= limit)
+    # MuJoCo applies exactly what was sent: replay the torques open loop and compare the actuator forces
+    d = mujoco.MjData(mj)
+    d.qpos[: params.N_JOINTS] = r.q_ref_rad[0]
+    for k in range(0, 200):
+        d.ctrl[:] = r.tau_Nm[k]
+        mujoco.mj_step(mj, d)
+        np.testing.assert_array_equal(d.actuator_force, r.tau_Nm[k])
+    np.testing.assert_array_equal(d.qpos[: params.N_JOINTS], r.q_rad[200])
+
+
+def _planted_reference(mj, distance_m: float, t_final_s: float):
+    """From rest at the goal pose, drive the hand `distance_m` along the approach axis (J+ step)."""
+    d = mujoco.MjData(mj)
+    q_end = np.radians(params.END_DEG)
+    d.qpos[: params.N_JOINTS] = q_end
+    mujoco.mj_kinematics(mj, d)
+    mujoco.mj_comPos(mj, d)
+    site = mj.site(model.END_EFFECTOR_SITE).id
+    jac = np.zeros((3, mj.nv))
+    mujoco.mj_jacSite(mj, d, jac, None, site)
+    axis = d.site_xmat[site].reshape(3, 3)[:, 2]
+    dq = np.linalg.pinv(jac[:, : params.N_JOINTS]) @ (distance_m * axis)
+    n = control.n_steps(t_final_s, mj.opt.timestep)
+    s = np.clip(np.arange(n + 1) * mj.opt.timestep / (0.6 * t_final_s), 0.0, 1.0)
+    shape = 3 * s**2 - 2 * s**3  # smooth 0 -> 1
+    q = q_end + shape[:, None] * dq
+    return q, np.zeros_like(q), np.zeros_like(q)
+
+
+@pytest.mark.parametrize("distance_m, hits", [(0.1, True), (-0.05, False)])
+def test_object_displaced_only_when_the_hand_is_driven_through_it(scene_mj, distance_m, hits):
+    tf = 1.5
+    ref = _planted_reference(scene_mj, distance_m, tf)
+    B, C = params.COEFFICIENT_SETS["nominal"]
+    r = control.rollout_c(
+        scene_mj, B, C, controller="pd-gravity", start_deg=params.END_DEG,
+        t_final_s=tf, reference_override=ref,
+    )
+    col = simulation.measurements(r)["collision"]
+    h = params.OBJECT_HALF_SIZE_M
+    if hits:
+        assert col["first_contact_s"] is not None and col["peak_contact_force_N"] > 0
+        assert col["min_hand_clearance_m"] < 0
+        assert col["object_displacement_m"] > 0.1 * h
+    else:
+        assert col["first_contact_s"] is None and col["peak_contact_force_N"] == 0
+        assert col["min_hand_clearance_m"] >= params.OBJECT_CLEARANCE_M - 2e-6  # at the start
+        assert col["object_displacement_m"] < 0.01 * h  # only settling on the stand
+
+
+def test_mjx_rollout_float64_equals_c_mujoco():
+    """Contact-free scene, pd-gravity: MJX (rnea holding torque) vs C (mj_inverse), q over the run."""
+    tf = 0.5
+    B = np.stack([np.full(7, 1.5), np.full(7, 2.5)])
+    C = np.stack([np.full(7, 3.0), np.full(7, 2.5)])
+    roll = simulation.mjx_rollout(jnp.float64, t_final_s=tf, chunk_size=2, record_q=True)
+    out = roll(B, C)
+    mj = scene.scene_model(with_object=False)
+    for i in range(2):
+        r = control.rollout_c(mj, B[i], C[i], controller="pd-gravity", t_final_s=tf)
+        assert rel_err(out["q_rad"][i], r.q_rad) <= 1e-8
+        energy = np.sum(np.abs(r.tau_Nm * r.qd_rad_s[:-1]), axis=0) * r.dt
+        assert rel_err(out["energy_per_joint_J"][i], energy) <= 1e-8
+        np.testing.assert_array_equal(out["saturated_steps"][i], r.saturated.sum(axis=0))
+
+
+# ---- renders, stage, CLI ------------------------------------------------------------------------
+
+
+def test_render_is_not_blank_and_poses_differ(scene_mj):
+    from baxter_jax import sim_figures
+
+    a = sim_figures.render_pose(scene_mj, np.radians(params.START_DEG), width=160, height=120)
+    b = sim_figures.render_pose(scene_mj, np.radians(params.END_DEG), width=160, height=120)
+    assert a.shape == (120, 160, 3) and a.dtype == np.uint8
+    assert len(np.unique(a.reshape(-1, 3), axis=0)) > 20 and a.std() > 5
+    assert np.mean(np.any(a != b, axis=-1)) > 0.01  # over 1 % of the pixels change
+
+
+def test_experiment_stage_record_and_report(tmp_path):
+    rec = simulation.experiment_stage(
+        tmp_path, {}, controllers=("pd-gravity",), dt=4e-3, clearances_m=(0.02,), with_fit=False
+    )
+    assert set(rec["runs"]) == set(simulation.STUDY_SETS)
+    on_disk = json.loads((tmp_path / "experiment.json").read_text())
+    assert on_disk["savings"]["paper-gs"]["pd-gravity"]["theory_saving_J"] == pytest.approx(
+        _model_energy(*params.COEFFICIENT_SETS["nominal"], params.N_SAMPLES)
+        - _model_energy(*params.COEFFICIENT_SETS["paper-gs"], params.N_SAMPLES),
+        rel=1e-9,
+    )
+    text = simulation.report_section(rec)
+    assert "Eq. 23" in text and "clearance 2 cm" in text and "disagree" in text
+
+
+def _cli(argv):
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = cli.main(argv)
+    return rc, buf.getvalue()
+
+
+def test_cli_json_fields_and_refusal(tmp_path):
+    rc, text = _cli(["simulate", "--coeffs", "nominal", "--dt", "0.004", "--json"])
+    assert rc == 0
+    out = json.loads(text)
+    for key in ("measured_energy_J", "model_energy_J", "saturated_steps"):
+        assert isinstance(out[key], (int, float))
+    assert len(out["max_tracking_error_deg"]) == 7 and len(out["final_error_deg"]) == 7
+    assert set(out["collision"]) >= {"first_contact_s", "peak_contact_force_N", "object_displacement_m"}
+    assert out["model_energy_J"] == pytest.approx(
+        _model_energy(*params.COEFFICIENT_SETS["nominal"], params.N_SAMPLES), rel=1e-12
+    )
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "result.json").write_text("{}")
+    rc, _ = _cli(["simulate", "--dt", "0.004", "--out", str(tmp_path / "taken")])
+    assert rc == cli.EXIT_USAGE
+    assert (tmp_path / "taken" / "result.json").read_text() == "{}"
+
+
+def test_write_json_is_strict(tmp_path):
+    path = simulation.write_json(tmp_path / "r.json", {"x": float("nan"), "y": [1.0, float("inf")]})
+    assert json.loads(path.read_text()) == {"x": None, "y": [1.0, None], "non_finite_replaced": True}
