@@ -193,9 +193,7 @@ def rollout_c(
     check_controller(controller)
     gains = gains or Gains()
     dt = float(mj.opt.timestep)
-    t, q_ref, qd_ref, qdd_ref = step_references(
-        B, C, start_deg, end_deg, t_final_s, dt, hold_hz
-    )
+    t, q_ref, qd_ref, qdd_ref = step_references(B, C, start_deg, end_deg, t_final_s, dt, hold_hz)
     if reference_override is not None:
         q_ref, qd_ref, qdd_ref = (np.asarray(x, np.float64) for x in reference_override)
         if q_ref.shape != t.shape + (params.N_JOINTS,):
@@ -361,7 +359,9 @@ class MjxRollout:
         B = np.concatenate([B, np.repeat(B[-1:], pad, 0)])
         C = np.concatenate([C, np.repeat(C[-1:], pad, 0)])
         parts = [
-            self._chunk(jnp.asarray(B[i : i + size], self.dtype), jnp.asarray(C[i : i + size], self.dtype))
+            self._chunk(
+                jnp.asarray(B[i : i + size], self.dtype), jnp.asarray(C[i : i + size], self.dtype)
+            )
             for i in range(0, B.shape[0], size)
         ]
         names = (
@@ -371,7 +371,8 @@ class MjxRollout:
             "saturated_steps",
             "peak_abs_torque_Nm",
         ) + (("q_rad",) if self.record_q else ())
-        out = {k: np.concatenate([np.asarray(p[i]) for p in parts])[:n] for i, k in enumerate(names)}
+        out = {
+            k: np.concatenate([np.asarray(p[i]) for p in parts])[:n] for i, k in enumerate(names)
+        }
         out["measured_energy_J"] = out["energy_per_joint_J"].sum(axis=-1)
         return out
-

@@ -39,7 +39,11 @@ CAMERA_LOOKAT_M = (0.1, -0.1, 0.1)
 CAMERA_DISTANCE_M = 2.1
 CAMERA_AZIMUTH_DEG = -20.0
 CAMERA_ELEVATION_DEG = -25.0
-HEADLIGHT_AMBIENT = (0.35, 0.35, 0.35)  # brighter than MuJoCo's default: the scene has one top light
+HEADLIGHT_AMBIENT = (
+    0.35,
+    0.35,
+    0.35,
+)  # brighter than MuJoCo's default: the scene has one top light
 HEADLIGHT_DIFFUSE = (0.6, 0.6, 0.6)
 GIF_FRAME_S = 0.1  # one GIF frame per 0.1 s of motion, played in real time
 
@@ -48,7 +52,9 @@ def model_torques_Nm(r: Rollout, arm: params.ArmParams | None = None) -> np.ndar
     """The model's inverse-dynamics torques (N m) of the reference sent at each step, (N, 7)."""
     inverse = control.InverseDynamics(arm)
     return np.array(
-        [inverse(q, qd, qdd) for q, qd, qdd in zip(r.q_ref_rad, r.qd_ref_rad_s, r.qdd_ref_rad_s2)][:-1]
+        [inverse(q, qd, qdd) for q, qd, qdd in zip(r.q_ref_rad, r.qd_ref_rad_s, r.qdd_ref_rad_s2)][
+            :-1
+        ]
     )
 
 
@@ -152,15 +158,24 @@ class PoseRenderer:
         self._ctx.make_current()
         self._pose(self._data, q_rad, object_qpos)
         mujoco.mjv_updateScene(
-            self.model, self._data, self._option, self._perturb, self._camera,
-            mujoco.mjtCatBit.mjCAT_ALL, self._scene,
+            self.model,
+            self._data,
+            self._option,
+            self._perturb,
+            self._camera,
+            mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
         )
         if shadow_q_rad is not None:
             self._pose(self._shadow, shadow_q_rad, shadow_object_qpos)
             first = self._scene.ngeom
             mujoco.mjv_addGeoms(
-                self.model, self._shadow, self._option, self._perturb,
-                mujoco.mjtCatBit.mjCAT_DYNAMIC, self._scene,
+                self.model,
+                self._shadow,
+                self._option,
+                self._perturb,
+                mujoco.mjtCatBit.mjCAT_DYNAMIC,
+                self._scene,
             )
             for i in range(first, self._scene.ngeom):
                 self._scene.geoms[i].rgba[3] = SHADOW_ALPHA
@@ -176,7 +191,9 @@ class PoseRenderer:
         self._ctx.free()
 
 
-def render_pose(mj: mujoco.MjModel, q_rad: np.ndarray, *, width: int = 320, height: int = 240) -> np.ndarray:
+def render_pose(
+    mj: mujoco.MjModel, q_rad: np.ndarray, *, width: int = 320, height: int = 240
+) -> np.ndarray:
     """One RGB render (height, width, 3) uint8 of the scene with the arm at q_rad (7,)."""
     renderer = PoseRenderer(mj, width, height)
     try:
@@ -186,7 +203,7 @@ def render_pose(mj: mujoco.MjModel, q_rad: np.ndarray, *, width: int = 320, heig
 
 
 def _state(r: Rollout, t_s: float) -> tuple[np.ndarray, np.ndarray | None]:
-    k = min(int(round(t_s / r.dt)), r.q_rad.shape[0] - 1)
+    k = min(round(t_s / r.dt), r.q_rad.shape[0] - 1)
     return r.q_rad[k], None if r.object_qpos is None else r.object_qpos[k]
 
 
@@ -241,7 +258,7 @@ def write_gif(
     finally:
         renderer.close()
     frames[0].save(
-        path, save_all=True, append_images=frames[1:], duration=int(round(1e3 * frame_s)), loop=0
+        path, save_all=True, append_images=frames[1:], duration=round(1e3 * frame_s), loop=0
     )
     return Path(path)
 
@@ -259,10 +276,14 @@ def experiment_figures(
         "sim_torques_nominal.png"
     )
     plot_power_comparison({"nominal": nominal, shown: optimum}, out_dir / "sim_power.png")
-    figs[f"Instantaneous power, measured vs model, nominal vs {shown} (Fig. 13 analogue)"] = "sim_power.png"
+    figs[f"Instantaneous power, measured vs model, nominal vs {shown} (Fig. 13 analogue)"] = (
+        "sim_power.png"
+    )
     mj = scene.scene_model()
     render_snapshots(mj, optimum, nominal, out_dir / "sim_snapshots.png", labels=(shown, "nominal"))
-    figs[f"{shown} solid, nominal translucent at t = 2, 5, 6, 7 s (Fig. 10 analogue)"] = "sim_snapshots.png"
+    figs[f"{shown} solid, nominal translucent at t = 2, 5, 6, 7 s (Fig. 10 analogue)"] = (
+        "sim_snapshots.png"
+    )
     write_gif(mj, optimum, nominal, out_dir / "sim_motion.gif")
     figs[f"Both runs in motion ({shown} solid, nominal translucent)"] = "sim_motion.gif"
     return figs

@@ -40,13 +40,17 @@ def add_parser(subparsers: Any, common: Any) -> argparse.ArgumentParser:
         choices=tuple(params.COEFFICIENT_SETS),
         help="a named set: the study's nominal (Table 4, default) or its optima (Table 5)",
     )
-    source.add_argument("--B", type=_seven_floats, metavar="b1,...,b7", help="explicit B (needs --C)")
+    source.add_argument(
+        "--B", type=_seven_floats, metavar="b1,...,b7", help="explicit B (needs --C)"
+    )
     source.add_argument(
         "--trajectory",
         metavar="FILE.json",
         help="a coefficient file exported by `reproduce` or `optimize` (B, C and its task)",
     )
-    parser.add_argument("--C", type=_seven_floats, metavar="c1,...,c7", help="explicit C (with --B)")
+    parser.add_argument(
+        "--C", type=_seven_floats, metavar="c1,...,c7", help="explicit C (with --B)"
+    )
     parser.add_argument(
         "--controller",
         choices=control.CONTROLLERS,
@@ -70,8 +74,12 @@ def add_parser(subparsers: Any, common: Any) -> argparse.ArgumentParser:
         metavar="M",
         help=f"the object's gap to the hand at the goal pose (m, default {params.OBJECT_CLEARANCE_M})",
     )
-    parser.add_argument("--render", action="store_true", help="snapshots at t = 2, 5, 6, 7 s (needs --out)")
-    parser.add_argument("--video", action="store_true", help="an animated GIF of the run (needs --out)")
+    parser.add_argument(
+        "--render", action="store_true", help="snapshots at t = 2, 5, 6, 7 s (needs --out)"
+    )
+    parser.add_argument(
+        "--video", action="store_true", help="an animated GIF of the run (needs --out)"
+    )
     parser.add_argument("--out", metavar="DIR", help="results folder (new or empty)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     return parser
@@ -112,7 +120,12 @@ def run(args: argparse.Namespace) -> int:
     label, B, C, task = _coefficients(args)
     out = new_results_dir(args.out) if args.out is not None else None
     result, rollout = simulate_rollout(
-        B, C, controller=args.controller, dt=args.dt, task=task, clearance_m=args.clearance,
+        B,
+        C,
+        controller=args.controller,
+        dt=args.dt,
+        task=task,
+        clearance_m=args.clearance,
         hold_hz=args.hold_hz,
     )
     result = {"label": label, **result}
@@ -125,8 +138,12 @@ def run(args: argparse.Namespace) -> int:
         shadow = None
         if label != "nominal":
             shadow = simulate_rollout(
-                *params.COEFFICIENT_SETS["nominal"], controller=args.controller, dt=args.dt,
-                task=task, clearance_m=args.clearance, hold_hz=args.hold_hz,
+                *params.COEFFICIENT_SETS["nominal"],
+                controller=args.controller,
+                dt=args.dt,
+                task=task,
+                clearance_m=args.clearance,
+                hold_hz=args.hold_hz,
             )[1]
             runs["nominal"] = shadow
         result["torque_rms_difference_Nm"] = sim_figures.plot_torque_comparison(
@@ -137,7 +154,10 @@ def run(args: argparse.Namespace) -> int:
         if args.render:
             figures["snapshots"] = "snapshots.png"
             sim_figures.render_snapshots(
-                mj, rollout, shadow if shadow is not None else rollout, out / figures["snapshots"],
+                mj,
+                rollout,
+                shadow if shadow is not None else rollout,
+                out / figures["snapshots"],
                 labels=(label, "nominal"),
             )
         if args.video:
@@ -163,7 +183,9 @@ def run(args: argparse.Namespace) -> int:
         + f"; saturated steps {result['saturated_steps']}"
     )
     if col["first_contact_s"] is None:
-        print(f"target object: no contact (smallest gap {1e3 * col['min_hand_clearance_m']:.1f} mm)")
+        print(
+            f"target object: no contact (smallest gap {1e3 * col['min_hand_clearance_m']:.1f} mm)"
+        )
     else:
         print(
             f"target object: hit at {col['first_contact_s']:.3f} s, peak force "
@@ -172,4 +194,3 @@ def run(args: argparse.Namespace) -> int:
     if out is not None:
         print(f"results in {out}")
     return 0
-

@@ -86,7 +86,9 @@ def measurements(r: Rollout) -> dict[str, Any]:
         "first_contact_s": float(r.t_s[touching[0]]) if touching.size else None,
         "contact_steps": int(touching.size),
         "peak_contact_force_N": float(r.contact_force_N.max()),
-        "object_displacement_m": float(np.linalg.norm(r.object_qpos[-1, :3] - r.object_qpos[0, :3])),
+        "object_displacement_m": float(
+            np.linalg.norm(r.object_qpos[-1, :3] - r.object_qpos[0, :3])
+        ),
         "min_hand_clearance_m": float(r.hand_gap_m.min()),
     }
     return out
@@ -136,7 +138,10 @@ def simulate_rollout(
         "B": B.tolist(),
         "C": C.tolist(),
         "clearance_m": clearance_m if with_object else None,
-        "gains": {"kp_Nm_rad": list((gains or Gains()).kp), "kd_Nm_s_rad": list((gains or Gains()).kd)},
+        "gains": {
+            "kp_Nm_rad": list((gains or Gains()).kp),
+            "kd_Nm_s_rad": list((gains or Gains()).kd),
+        },
         "model_energy_J": model_J,
         "model_energy_step_grid_J": model_step_J,
         **meas,
@@ -235,7 +240,7 @@ def fit_nominal(
         best = None
         for B0, C0 in ((params.NOMINAL_B[j], params.NOMINAL_C[j]), (1.0, 2.0), (0.3, 1.5)):
             fit = scipy.optimize.least_squares(
-                lambda x: _s_curve_deg(t, *x) - y,
+                lambda x, y=y: _s_curve_deg(t, *x) - y,
                 x0=(A0, B0, C0, D0),
                 bounds=((-np.inf, 1e-9, 1.0, -np.inf), (np.inf, np.inf, 10.0, np.inf)),
                 x_scale="jac",
@@ -360,9 +365,17 @@ def experiment_stage(
             if ctrl == control.DEFAULT_CONTROLLER:
                 default_runs[name] = (res, r)
     optima = [n for n in all_sets if n != "nominal"]
-    shown = min(optima, key=lambda n: runs[n][controllers[0]]["model_energy_J"]) if optima else "nominal"
+    shown = (
+        min(optima, key=lambda n: runs[n][controllers[0]]["model_energy_J"])
+        if optima
+        else "nominal"
+    )
     record: dict[str, Any] = {
-        "task": {"start_deg": list(task.start_deg), "end_deg": list(task.end_deg), "t_final_s": task.t_final_s},
+        "task": {
+            "start_deg": list(task.start_deg),
+            "end_deg": list(task.end_deg),
+            "t_final_s": task.t_final_s,
+        },
         "dt_s": dt,
         "controllers": list(controllers),
         "default_controller": control.DEFAULT_CONTROLLER,
@@ -427,20 +440,28 @@ def report_section(record: Mapping[str, Any]) -> str:
     lines = [
         "## The experiment in simulation (MuJoCo as the robot)",
         "",
-        f"Baxter's joint PD loop (gains of Rethink's baxter_simulator), physics step "
-        f"{1e3 * record['dt_s']:g} ms, Euler, reference sent every step; default controller "
-        f"`{ctrl0}`. The study's robot is replaced by our model: the simulated measurement differs "
-        "from the model only by what the closed loop adds (tracking error, PD and saturation).",
+        (
+            f"Baxter's joint PD loop (gains of Rethink's baxter_simulator), physics step "
+            f"{1e3 * record['dt_s']:g} ms, Euler, reference sent every step; default controller "
+            f"`{ctrl0}`. The study's robot is replaced by our model: the simulated measurement "
+            "differs from the model only by what the closed loop adds (tracking error, PD, "
+            "saturation)."
+        ),
         "",
-        "### Energy: model vs simulated measurement (study Eq. 23: theory "
-        f"{params.STUDY_GS_ENERGY_J} J vs experiment {params.STUDY_EQ23_MEASURED_ENERGY_J} J)",
+        (
+            "### Energy: model vs simulated measurement (study Eq. 23: theory "
+            f"{params.STUDY_GS_ENERGY_J} J vs experiment {params.STUDY_EQ23_MEASURED_ENERGY_J} J)"
+        ),
         "",
         _row(["set", "model E (J)"] + [f"measured E, `{c}` (J)" for c in ctrls]),
         "|" + "---|" * (2 + len(ctrls)),
     ]
     for name, by_ctrl in record["runs"].items():
         model = by_ctrl[ctrls[0]]["model_energy_J"]
-        cells = [f"{by_ctrl[c]['measured_energy_J']:.4f} ({by_ctrl[c]['energy_difference_percent']:+.3f} %)" for c in ctrls]
+        cells = [
+            f"{by_ctrl[c]['measured_energy_J']:.4f} ({by_ctrl[c]['energy_difference_percent']:+.3f} %)"
+            for c in ctrls
+        ]
         lines.append(_row([name, f"{model:.4f}"] + cells))
     lines += [
         "",
@@ -453,23 +474,51 @@ def report_section(record: Mapping[str, Any]) -> str:
     ]
     for name, by_ctrl in record["savings"].items():
         s0 = by_ctrl[ctrls[0]]
-        cells = [f"{by_ctrl[c]['measured_saving_J']:.4f} ({by_ctrl[c]['measured_saving_percent']:.2f} %)" for c in ctrls]
-        lines.append(_row([name, f"{s0['theory_saving_J']:.4f} ({s0['theory_saving_percent']:.2f} %)"] + cells))
+        cells = [
+            f"{by_ctrl[c]['measured_saving_J']:.4f} ({by_ctrl[c]['measured_saving_percent']:.2f} %)"
+            for c in ctrls
+        ]
+        lines.append(
+            _row(
+                [name, f"{s0['theory_saving_J']:.4f} ({s0['theory_saving_percent']:.2f} %)"] + cells
+            )
+        )
     lines += ["", "### Tracking under each controller", ""]
-    lines += [_row(["set", "controller", "max tracking error (deg)", "error at t_f (deg)", "saturated steps"]), "|---|---|---|---|---|"]
+    lines += [
+        _row(
+            [
+                "set",
+                "controller",
+                "max tracking error (deg)",
+                "error at t_f (deg)",
+                "saturated steps",
+            ]
+        ),
+        "|---|---|---|---|---|",
+    ]
     for name, by_ctrl in record["runs"].items():
         for c in ctrls:
             r = by_ctrl[c]
-            lines.append(_row([
-                name, c, f"{max(r['max_tracking_error_deg']):.4f}", f"{max(r['final_error_deg']):.4f}", r["saturated_steps"],
-            ]))
+            lines.append(
+                _row(
+                    [
+                        name,
+                        c,
+                        f"{max(r['max_tracking_error_deg']):.4f}",
+                        f"{max(r['final_error_deg']):.4f}",
+                        r["saturated_steps"],
+                    ]
+                )
+            )
     sweeps = record.get("clearance_sweep") or {}
     for ctrl, sweep in sweeps.items():
         clearances = [e["clearance_m"] for e in next(iter(sweep.values()))]
         lines += [
             "",
-            f"### Collision with the target object, `{ctrl}` (study: the nominal hits it at about "
-            f"{params.STUDY_CONTACT_TIME_S:g} s, the optimum does not)",
+            (
+                f"### Collision with the target object, `{ctrl}` (study: the nominal hits it at "
+                f"about {params.STUDY_CONTACT_TIME_S:g} s, the optimum does not)"
+            ),
             "",
             _row(["set"] + [f"clearance {100 * c:g} cm" for c in clearances]),
             "|" + "---|" * (1 + len(clearances)),
@@ -477,14 +526,19 @@ def report_section(record: Mapping[str, Any]) -> str:
         for name, entries in sweep.items():
             lines.append(_row([name] + [_contact_cell(e) for e in entries]))
         lines += ["", "Smallest hand-object gap over the run (mm; negative: penetration):", ""]
-        lines += [_row(["set"] + [f"{100 * c:g} cm" for c in clearances]), "|" + "---|" * (1 + len(clearances))]
+        lines += [
+            _row(["set"] + [f"{100 * c:g} cm" for c in clearances]),
+            "|" + "---|" * (1 + len(clearances)),
+        ]
         for name, entries in sweep.items():
             lines.append(_row([name] + [f"{1e3 * e['min_hand_clearance_m']:.1f}" for e in entries]))
     if sweeps:
         lines += [
             "",
-            "The object sits on the gripper's approach axis beyond the goal pose; the clearance is its "
-            "gap to the hand at the goal (rule fixed before any run, docs/simulation.md).",
+            (
+                "The object sits on the gripper's approach axis beyond the goal pose; the clearance "
+                "is its gap to the hand at the goal (rule fixed before any run, docs/simulation.md)."
+            ),
         ]
     fit = record.get("nominal_fit")
     if fit:
@@ -492,16 +546,35 @@ def report_section(record: Mapping[str, Any]) -> str:
             "",
             "### Where the nominal came from: a rate-limited position step, fitted with A tanh(B t^C) + D",
             "",
-            _row(["joint", "fitted B", "Table 4 B", "fitted C", "Table 4 C", "RMS residual (deg)",
-                  "max residual (deg)", "arrival (s): executed / Table 4"]),
+            _row(
+                [
+                    "joint",
+                    "fitted B",
+                    "Table 4 B",
+                    "fitted C",
+                    "Table 4 C",
+                    "RMS residual (deg)",
+                    "max residual (deg)",
+                    "arrival (s): executed / Table 4",
+                ]
+            ),
             "|---|---|---|---|---|---|---|---|",
         ]
         for j in fit["joints"]:
-            lines.append(_row([
-                j["joint"], f"{j['B']:.4g}", j["table4_B"], f"{j['C']:.4g}", j["table4_C"],
-                f"{j['rms_residual_deg']:.3f}", f"{j['max_residual_deg']:.3f}",
-                f"{_f(j['executed_arrival_s'])} / {_f(j['table4_arrival_s'])}",
-            ]))
+            lines.append(
+                _row(
+                    [
+                        j["joint"],
+                        f"{j['B']:.4g}",
+                        j["table4_B"],
+                        f"{j['C']:.4g}",
+                        j["table4_C"],
+                        f"{j['rms_residual_deg']:.3f}",
+                        f"{j['max_residual_deg']:.3f}",
+                        f"{_f(j['executed_arrival_s'])} / {_f(j['table4_arrival_s'])}",
+                    ]
+                )
+            )
     figs = record.get("figures") or {}
     if figs:
         lines += ["", "### Figures", ""]
@@ -537,12 +610,11 @@ def _disagreements(record: Mapping[str, Any]) -> list[str]:
     default_c = record["object_clearance_m"]
     for ctrl, sweep in record.get("clearance_sweep", {}).items():
         at_default = {
-            n: next((e for e in es if e["clearance_m"] == default_c), None) for n, es in sweep.items()
+            n: next((e for e in es if e["clearance_m"] == default_c), None)
+            for n, es in sweep.items()
         }
         verdicts = ", ".join(
-            f"{n} {'hits at %.2f s' % e['first_contact_s'] if e['first_contact_s'] is not None else 'no contact'}"
-            for n, e in at_default.items()
-            if e is not None
+            f"{n} " + _contact_cell(e) for n, e in at_default.items() if e is not None
         )
         hit_counts = ", ".join(
             f"{n} {sum(e['first_contact_s'] is not None for e in es)}/{len(es)}"

@@ -16,11 +16,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import rel_err
 
 from baxter_jax import cli, control, model, params, scene, simulation
 from baxter_jax.energy import Evaluator, Task
-
-from conftest import rel_err
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +49,13 @@ def test_scene_motors_contacts_and_inertia(scene_mj):
         np.testing.assert_array_equal(m.actuator_forcerange[j], (-limit, limit))
     assert not m.jnt_limited.any()
     assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)  # pairs only
-    pairs = {frozenset((m.geom(int(a)).name, m.geom(int(b)).name)) for a, b in zip(m.pair_geom1, m.pair_geom2)}
-    assert pairs == {frozenset(p) for p in (("hand", "object"), ("object", "stand"), ("object", "floor"))}
+    pairs = {
+        frozenset((m.geom(int(a)).name, m.geom(int(b)).name))
+        for a, b in zip(m.pair_geom1, m.pair_geom2)
+    }
+    assert pairs == {
+        frozenset(p) for p in (("hand", "object"), ("object", "stand"), ("object", "floor"))
+    }
     arm = model.mj_model()
     n = arm.nbody
     np.testing.assert_array_equal(m.body_mass[:n], arm.body_mass)  # the massless hand adds nothing
@@ -92,7 +96,7 @@ def test_control_laws_numpy_and_jax_agree_with_the_formula(rng):
 
 def test_reference_hold_is_piecewise_constant():
     B, C = params.COEFFICIENT_SETS["nominal"]
-    t, q, _, _ = control.step_references(B, C, params.START_DEG, params.END_DEG, 1.0, 1e-3, 100.0)
+    _, q, _, _ = control.step_references(B, C, params.START_DEG, params.END_DEG, 1.0, 1e-3, 100.0)
     np.testing.assert_array_equal(q[10:20], np.repeat(q[10:11], 10, axis=0))
     assert not np.array_equal(q[19], q[20])
     with pytest.raises(ValueError, match="whole steps"):
@@ -130,7 +134,7 @@ def test_torque_saturation_is_respected():
     # MuJoCo applies exactly what was sent: replay the torques open loop and compare the actuator forces
     d = mujoco.MjData(mj)
     d.qpos[: params.N_JOINTS] = r.q_ref_rad[0]
-    for k in range(0, 200):
+    for k in range(200):
         d.ctrl[:] = r.tau_Nm[k]
         mujoco.mj_step(mj, d)
         np.testing.assert_array_equal(d.actuator_force, r.tau_Nm[k])
@@ -162,8 +166,13 @@ def test_object_displaced_only_when_the_hand_is_driven_through_it(scene_mj, dist
     ref = _planted_reference(scene_mj, distance_m, tf)
     B, C = params.COEFFICIENT_SETS["nominal"]
     r = control.rollout_c(
-        scene_mj, B, C, controller="pd-gravity", start_deg=params.END_DEG,
-        t_final_s=tf, reference_override=ref,
+        scene_mj,
+        B,
+        C,
+        controller="pd-gravity",
+        start_deg=params.END_DEG,
+        t_final_s=tf,
+        reference_override=ref,
     )
     col = simulation.measurements(r)["collision"]
     h = params.OBJECT_HALF_SIZE_M
@@ -235,7 +244,11 @@ def test_cli_json_fields_and_refusal(tmp_path):
     for key in ("measured_energy_J", "model_energy_J", "saturated_steps"):
         assert isinstance(out[key], (int, float))
     assert len(out["max_tracking_error_deg"]) == 7 and len(out["final_error_deg"]) == 7
-    assert set(out["collision"]) >= {"first_contact_s", "peak_contact_force_N", "object_displacement_m"}
+    assert set(out["collision"]) >= {
+        "first_contact_s",
+        "peak_contact_force_N",
+        "object_displacement_m",
+    }
     assert out["model_energy_J"] == pytest.approx(
         _model_energy(*params.COEFFICIENT_SETS["nominal"], params.N_SAMPLES), rel=1e-12
     )
@@ -248,4 +261,8 @@ def test_cli_json_fields_and_refusal(tmp_path):
 
 def test_write_json_is_strict(tmp_path):
     path = simulation.write_json(tmp_path / "r.json", {"x": float("nan"), "y": [1.0, float("inf")]})
-    assert json.loads(path.read_text()) == {"x": None, "y": [1.0, None], "non_finite_replaced": True}
+    assert json.loads(path.read_text()) == {
+        "x": None,
+        "y": [1.0, None],
+        "non_finite_replaced": True,
+    }
