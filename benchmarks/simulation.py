@@ -5,7 +5,8 @@
 
 Rows: for each batch size, rollouts/s and physics steps/s of `simulation.mjx_rollout` (pd-gravity,
 1 ms steps, the contact-free scene, candidates drawn uniformly in the study's box), timed on a second
-call after a compiling first call (compile time reported apart). Baselines in the same process: the
+call after a compiling first call (compile time reported apart), with the float32 energies of the
+first 4 candidates checked against the float64 C loop. Baselines in the same process: the
 C MuJoCo closed loop of `control.rollout_c` (the same controller, one candidate at a time, Python
 loop, timed after a warm-up run) and a bare `mj_step` loop with constant controls (the physics alone). Writes one JSON record
 (device, versions, command, rows) under --out.
@@ -90,6 +91,16 @@ def main() -> None:
         t0 = time.perf_counter()
         out = roll(Bn, Cn)
         wall_s = time.perf_counter() - t0
+        # float32 MJX against the float64 C loop on the first candidates: is the fast path right?
+        n_check = min(n, 4)
+        c_energy = np.array(
+            [
+                simulation.measurements(
+                    control.rollout_c(mj, b, c, controller=args.controller, t_final_s=args.t_final)
+                )["measured_energy_J"]
+                for b, c in zip(Bn[:n_check], Cn[:n_check])
+            ]
+        )
         row = {
             "batch": n,
             "chunk_size": min(n, args.chunk_size),
@@ -98,6 +109,9 @@ def main() -> None:
             "rollouts_per_s": n / wall_s,
             "steps_per_s": n * n_steps / wall_s,
             "finite": bool(np.all(np.isfinite(out["measured_energy_J"]))),
+            "max_rel_err_energy_vs_c_float64": float(
+                np.max(np.abs(out["measured_energy_J"][:n_check] / c_energy - 1.0))
+            ),
         }
         rows.append(row)
         print(

@@ -252,6 +252,16 @@ def test_cli_json_fields_and_refusal(tmp_path):
     assert out["model_energy_J"] == pytest.approx(
         _model_energy(*params.COEFFICIENT_SETS["nominal"], params.N_SAMPLES), rel=1e-12
     )
+    exported = {"label": "gs", "B": list(params.PAPER_GS_B), "C": list(params.PAPER_GS_C)}
+    exported["task"] = {"start_deg": list(params.START_DEG), "end_deg": list(params.END_DEG)}
+    exported["task"]["t_final_s"] = 12.0
+    (tmp_path / "gs.json").write_text(json.dumps(exported))
+    rc, text = _cli(
+        ["simulate", "--trajectory", str(tmp_path / "gs.json"), "--dt", "0.004", "--json"]
+    )
+    assert rc == 0
+    out = json.loads(text)
+    assert out["label"] == "gs" and out["B"] == list(params.PAPER_GS_B)
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "result.json").write_text("{}")
     rc, _ = _cli(["simulate", "--dt", "0.004", "--out", str(tmp_path / "taken")])
