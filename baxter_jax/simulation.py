@@ -31,8 +31,8 @@ from .energy import Evaluator, Task, cpu_compiler_options, validate_coefficients
 from .params import ArmParams
 
 # Zero-phase 4th-order Butterworth low-pass on the executed joint velocities before differentiating
-# twice for the jerk: it removes the step-to-step noise of the Euler integration but keeps the wrists'
-# lightly damped PD ringing (about 20 Hz with Kd = 0.1, damping ratio ~0.06), which is real motion.
+# twice for the jerk: it removes the step-to-step noise of the Euler integration but keeps the lightly
+# damped PD loops' ringing (1-20 Hz, docs/simulation.md), which is real motion.
 JERK_FILTER_HZ = 50.0
 STUDY_SETS = ("nominal", "paper-ga", "paper-gs")
 
