@@ -597,15 +597,27 @@ def _disagreements(record: Mapping[str, Any]) -> list[str]:
     if "nominal" in runs and "paper-gs" in runs:
         nom, gs = runs["nominal"][ctrl0], runs["paper-gs"][ctrl0]
         saving = record["savings"]["paper-gs"][ctrl0]
+        study_gap = params.STUDY_GS_ENERGY_J - params.STUDY_EQ23_MEASURED_ENERGY_J
         out.append(
-            f"- Energy level: Table 5's GS set costs {gs['model_energy_J']:.3f} J in our model "
-            f"(study: {params.STUDY_GS_ENERGY_J} J) and {gs['measured_energy_J']:.3f} J measured under "
-            f"`{ctrl0}`; the nominal {nom['model_energy_J']:.3f} J / {nom['measured_energy_J']:.3f} J. "
-            f"The saving is {saving['theory_saving_percent']:.2f} % in theory and "
+            f"- Eq. 23: the study's GS optimum costs {params.STUDY_GS_ENERGY_J} J in theory and "
+            f"{params.STUDY_EQ23_MEASURED_ENERGY_J} J measured ({study_gap:+.4f} J); ours "
+            f"{gs['model_energy_J']:.4f} J in the model and {gs['measured_energy_J']:.4f} J "
+            f"simulated under `{ctrl0}` ({gs['model_energy_J'] - gs['measured_energy_J']:+.4f} J). "
+            + (
+                "The simulated loop spends more than the model: its PD corrections of the tracking "
+                "error cost energy, while the study measured slightly less than its theory."
+                if gs["measured_energy_J"] > gs["model_energy_J"]
+                else "Like the study, the simulated loop spends slightly less than the model."
+            )
+        )
+        out.append(
+            f"- Energy level: the saving of Table 5's GS set over the nominal is "
+            f"{saving['theory_saving_percent']:.2f} % in theory and "
             f"{saving['measured_saving_percent']:.2f} % simulated, against the study's 20.3 %. "
-            "Cause: the model, not the loop: our arm (calibrated spring, URDF COMs, no products of "
-            "inertia) is not the study's unpublished one, so its optimum is elsewhere; theory and "
-            "simulated experiment agree with each other as the study's Eq. 23 does."
+            f"Cause: the model, not the loop: our arm (calibrated spring, URDF COMs, no products of "
+            f"inertia) is not the study's unpublished one, so the GS set costs "
+            f"{gs['model_energy_J']:.3f} J here (study {params.STUDY_GS_ENERGY_J} J) for a nominal "
+            f"of {nom['model_energy_J']:.3f} J, and its optimum lies elsewhere."
         )
     default_c = record["object_clearance_m"]
     for ctrl, sweep in record.get("clearance_sweep", {}).items():
