@@ -268,9 +268,10 @@ class MjxRollout:
     takes B, C (n, 7) and returns numpy arrays: measured_energy_J (n,), energy_per_joint_J (n, 7),
     max_tracking_error_rad (n, 7), final_error_rad (n, 7), saturated_steps (n, 7), peak_abs_torque_Nm
     (n, 7), and with `record_q` the joint angles q_rad (n, N + 1, 7) (a check of the physics, which
-    stacks every step: for short runs only). `compiler_options` go to `jax.jit` (on XLA:CPU, MJX wants
-    fusion off: `energy.cpu_compiler_options('mjx')`). Candidates run in jitted chunks of `chunk_size` (the last padded), so memory is bounded
-    by chunk x state, independent of the number of steps.
+    stacks every step: for short runs only). `compiler_options` go to `jax.jit` (on XLA:CPU, MJX
+    wants fusion off: `energy.cpu_compiler_options('mjx')`). Candidates run in jitted chunks of
+    `chunk_size` (the last padded), so memory is bounded by chunk x state, independent of the number
+    of steps. Jerk and the object's verdict are measured by the C loop only.
     """
 
     def __init__(
