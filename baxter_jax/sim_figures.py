@@ -210,16 +210,19 @@ def _state(r: Rollout, t_s: float) -> tuple[np.ndarray, np.ndarray | None]:
 def render_snapshots(
     mj: mujoco.MjModel,
     solid: Rollout,
-    shadow: Rollout,
+    shadow: Rollout | None,
     path: str | os.PathLike[str],
     *,
     times_s: Sequence[float] = params.STUDY_SNAPSHOT_TIMES_S,
     labels: tuple[str, str] = ("optimum", "nominal"),
 ) -> Path:
-    """Fig. 10 analogue: frames at `times_s`, `solid` drawn solid and `shadow` translucent, one PNG."""
+    """Fig. 10 analogue: frames at `times_s`, `solid` drawn solid and `shadow` (if any) translucent."""
     renderer = PoseRenderer(mj, 480, 360)
     try:
-        frames = [renderer.render(*_state(solid, t), *_state(shadow, t)) for t in times_s]
+        frames = [
+            renderer.render(*_state(solid, t), *(_state(shadow, t) if shadow else (None, None)))
+            for t in times_s
+        ]
     finally:
         renderer.close()
     fig, axes = plt.subplots(1, len(frames), figsize=(4 * len(frames), 3.4))
@@ -227,7 +230,8 @@ def render_snapshots(
         ax.imshow(frame)
         ax.set_title(f"t = {t:g} s")
         ax.axis("off")
-    fig.suptitle(f"{labels[0]} solid, {labels[1]} translucent; the target object in yellow")
+    shadowed = f", {labels[1]} translucent" if shadow is not None else ""
+    fig.suptitle(f"{labels[0]}{shadowed}; the target object in yellow")
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)

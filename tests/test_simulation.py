@@ -276,3 +276,34 @@ def test_write_json_is_strict(tmp_path):
         "y": [1.0, None],
         "non_finite_replaced": True,
     }
+
+
+def test_cli_render_writes_the_figures(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "run"
+    rc, _ = _cli(["simulate", "--dt", "0.004", "--render", "--out", str(out)])
+    assert rc == 0
+    record = json.loads((out / "result.json").read_text())
+    assert set(record["files"]) == {"torques", "power", "snapshots"}
+    with Image.open(out / record["files"]["snapshots"]) as png:
+        assert np.asarray(png).std() > 5
+
+
+def test_gif_covers_the_run(tmp_path):
+    from PIL import Image
+
+    from baxter_jax import sim_figures
+
+    mj = scene.scene_model()
+    B, C = np.full(7, 1.5), np.full(7, 3.0)
+    solid = control.rollout_c(mj, B, C, t_final_s=1.0)
+    shadow = control.rollout_c(mj, *params.COEFFICIENT_SETS["nominal"], t_final_s=1.0)
+    path = sim_figures.write_gif(mj, solid, shadow, tmp_path / "m.gif", width=160, height=120)
+    with Image.open(path) as gif:
+        durations = []
+        for k in range(gif.n_frames):
+            gif.seek(k)
+            durations.append(gif.info["duration"])
+    assert gif.n_frames > 5  # identical frames may be merged, their durations added
+    assert sum(durations) == pytest.approx(1e3 * (1.0 + sim_figures.GIF_FRAME_S), abs=1)
