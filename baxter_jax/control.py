@@ -33,6 +33,7 @@ from . import model, params, scene, trajectory
 from .dynamics import torque_fn
 from .params import ArmParams
 
+Arr = np.ndarray | jax.Array  # the laws take and return either kind
 CONTROLLERS = ("pd", "pd-gravity", "pd-feedforward")
 DEFAULT_CONTROLLER = "pd-gravity"
 
@@ -60,17 +61,27 @@ def check_controller(controller: str) -> None:
         raise ValueError(f"unknown controller {controller!r}; expected one of {CONTROLLERS}")
 
 
-def pd_torque(q, qd, q_ref, qd_ref, kp, kd):
+def pd_torque(q: Arr, qd: Arr, q_ref: Arr, qd_ref: Arr, kp: Arr, kd: Arr) -> Arr:
     """PD torque (N m), (..., 7): Kp (q_ref - q) + Kd (qd_ref - qd); angles in rad, rates in rad/s."""
     return kp * (q_ref - q) + kd * (qd_ref - qd)
 
 
-def saturate(tau, limit):
+def saturate(tau: Arr, limit: Arr) -> tuple[Arr, Arr]:
     """Torques clipped to +-limit and the mask of clipped entries, both (..., 7)."""
     return tau.clip(-limit, limit), abs(tau) > limit
 
 
-def control_torque(controller: str, q, qd, q_ref, qd_ref, kp, kd, model_torque, limit):
+def control_torque(
+    controller: str,
+    q: Arr,
+    qd: Arr,
+    q_ref: Arr,
+    qd_ref: Arr,
+    kp: Arr,
+    kd: Arr,
+    model_torque: Arr,
+    limit: Arr,
+) -> tuple[Arr, Arr]:
     """Applied torque (N m) and saturation mask, (..., 7), of one controller mode.
 
     model_torque: g(q) for `pd-gravity`, the reference's inverse dynamics for `pd-feedforward`;
