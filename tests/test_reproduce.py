@@ -53,6 +53,7 @@ TINY = {
         "max_iterations": 3,
         "options": {"n_sobol": 4, "n_uniform": 0},
     },
+    "simulation": {"controllers": ["pd-gravity"], "dt_s": 0.004, "clearances_m": [0.0, 0.05]},
 }
 
 

@@ -15,6 +15,7 @@ COMMANDS: tuple[str, ...] = (
     "optimize",
     "sensitivity",
     "stepsize",
+    "simulate",
     "calibrate",
     "model",
     "bench",

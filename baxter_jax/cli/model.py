@@ -11,28 +11,43 @@ from typing import Any
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register the command."""
     mod = subparsers.add_parser("model", help="print, write or check the MJCF model")
-    mod.add_argument("--write", action="store_true", help="regenerate assets/baxter_arm.xml")
+    mod.add_argument(
+        "--write",
+        action="store_true",
+        help="regenerate assets/baxter_arm.xml and assets/baxter_scene.xml",
+    )
     mod.add_argument(
         "--check",
         action="store_true",
-        help="exit 1 if assets/baxter_arm.xml differs from what the generator writes",
+        help="exit 1 if a generated asset differs from what its generator writes",
     )
     mod.set_defaults(handler=run)
     return mod
 
 
 def run(args: argparse.Namespace) -> int:
-    from baxter_jax.physics.model import ASSET_PATH, mjcf_xml, write_asset
+    """Print the arm's MJCF, or write / check both generated assets (arm and scene)."""
+    from baxter_jax.physics import model, scene
 
+    assets = (
+        (model.ASSET_PATH, model.mjcf_xml, model.write_asset),
+        (scene.ASSET_PATH, scene.scene_xml, scene.write_asset),
+    )
     if args.write:
-        print(write_asset())
+        for _, _, write in assets:
+            print(write())
         return 0
     if args.check:
-        asset = Path(ASSET_PATH)
-        same = asset.exists() and asset.read_text() == mjcf_xml()
-        print(
-            f"{ASSET_PATH}: {'up to date' if same else 'DIFFERS from the generator (run: baxter-jax model --write)'}"
-        )
-        return 0 if same else 1
-    sys.stdout.write(mjcf_xml())
+        status = 0
+        for path, generate, _ in assets:
+            same = Path(path).exists() and Path(path).read_text() == generate()
+            verdict = (
+                "up to date"
+                if same
+                else "DIFFERS from the generator (run: baxter-jax model --write)"
+            )
+            print(f"{path}: {verdict}")
+            status |= 0 if same else 1
+        return status
+    sys.stdout.write(model.mjcf_xml())
     return 0

@@ -14,6 +14,7 @@ that a results folder can be re-run exactly. The defaults are the study's reprod
     [sensitivity]   # presets, gradient (DGSM) and Sobol' sample sizes, bootstrap resamples
     [stepsize]      # presets, finite-difference steps, starts and iterations
     [export]        # rate of the exported trajectory CSVs (Hz)
+    [simulation]    # the experiment in MuJoCo: controllers, physics step, clearance sweep
 
 A stage whose ``presets`` list is empty is skipped. :meth:`Experiment.quick` gives the same
 pipeline on small budgets (``--quick``).
@@ -30,6 +31,7 @@ from typing import Any
 
 from baxter_jax import params
 from baxter_jax.energy import ENERGY_MEASURES, Task
+from baxter_jax.physics.control import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.physics.dynamics import BACKENDS
 from baxter_jax.problem import PRESETS
 from baxter_jax.studies.optimization import METHODS as OPTIMIZERS
@@ -256,6 +258,48 @@ class ExportConfig:
         object.__setattr__(self, "rate_hz", rate)
 
 
+@dataclasses.dataclass(frozen=True)
+class SimulationConfig:
+    """The experiment in simulation (docs/simulation.md): the nominal, the study's Table 5 sets and
+    the best optimum of each preset executed under Baxter's PD loop in MuJoCo.
+
+    ``controllers``: every one is run (the report's default is pd-gravity); ``dt_s``: physics step
+    (s); ``clearances_m``: the target object's clearance sweep (m); ``fit_nominal``: fit S-curves
+    to the PD loop's rate-limited steps (Table 4 analogue); ``run``: false skips the stage.
+    """
+
+    controllers: tuple[str, ...] = CONTROLLERS
+    dt_s: float = params.SIM_TIMESTEP_S
+    clearances_m: tuple[float, ...] = params.CLEARANCE_SWEEP_M
+    fit_nominal: bool = True
+    run: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self,
+            "controllers",
+            _choices("simulation.controllers", self.controllers, CONTROLLERS, empty=False),
+        )
+        if DEFAULT_CONTROLLER not in self.controllers:
+            raise _fail(
+                "simulation.controllers",
+                f"must include {DEFAULT_CONTROLLER!r}, the report's default (Baxter's own loop)",
+            )
+        dt = _number("simulation.dt_s", self.dt_s)
+        if not 0 < dt <= 0.01:
+            raise _fail("simulation.dt_s", f"must be in (0, 0.01] s, got {dt}")
+        object.__setattr__(self, "dt_s", dt)
+        clearances = _numbers("simulation.clearances_m", self.clearances_m, 0.0)
+        if not clearances:
+            raise _fail("simulation.clearances_m", "needs at least one clearance")
+        object.__setattr__(self, "clearances_m", clearances)
+        for name in ("fit_nominal", "run"):
+            if not isinstance(getattr(self, name), bool):
+                raise _fail(
+                    f"simulation.{name}", f"expected true or false, got {getattr(self, name)!r}"
+                )
+
+
 TABLES: dict[str, type] = {
     "task": TaskConfig,
     "numerics": NumericsConfig,
@@ -263,6 +307,7 @@ TABLES: dict[str, type] = {
     "sensitivity": SensitivityConfig,
     "stepsize": StepsizeConfig,
     "export": ExportConfig,
+    "simulation": SimulationConfig,
 }
 
 
@@ -278,6 +323,7 @@ class Experiment:
     sensitivity: SensitivityConfig = dataclasses.field(default_factory=SensitivityConfig)
     stepsize: StepsizeConfig = dataclasses.field(default_factory=StepsizeConfig)
     export: ExportConfig = dataclasses.field(default_factory=ExportConfig)
+    simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
 
     def __post_init__(self) -> None:
         for key in ("name", "description"):
@@ -335,6 +381,9 @@ class Experiment:
                 n_starts=4,
                 max_iterations=15,
                 options={**self.stepsize.options, "n_sobol": 32, "n_uniform": 0},
+            ),
+            simulation=dataclasses.replace(
+                self.simulation, dt_s=0.002, clearances_m=(0.0, 0.02, 0.05), fit_nominal=False
             ),
         )
 

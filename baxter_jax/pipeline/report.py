@@ -14,6 +14,7 @@ from typing import Any
 
 from baxter_jax import params
 from baxter_jax.studies.common import feasible
+from baxter_jax.studies.simulation import report_section
 
 __all__ = ["write_report"]
 
@@ -451,6 +452,21 @@ def _trajectories(results: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def _experiment(results: dict[str, Any]) -> list[str]:
+    """The simulated experiment's section (its numbers and causes) and its figures."""
+    record = results["experiment"]
+    lines = [*report_section(record), ""]
+    for caption, path in record.get("figures", {}).items():
+        target = f"{record['folder']}/{path}"
+        lines += [
+            f"![{caption}]({target})"
+            if target.endswith((".png", ".gif"))
+            else f"- {caption}: `{target}`",
+            "",
+        ]
+    return lines
+
+
 def write_report(results: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write report.md from results.json's data; returns the path."""
     lines = _header(results)
@@ -462,6 +478,8 @@ def write_report(results: dict[str, Any], path: str | os.PathLike[str]) -> Path:
         lines += _sensitivity(results)
     if results.get("stepsize"):
         lines += _stepsize(results)
+    if results.get("experiment"):
+        lines += _experiment(results)
     lines += _figures(results)
     lines += _trajectories(results)
     path = Path(path)

@@ -44,7 +44,16 @@ from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["STAGES", "run_experiment"]
 
-STAGES = ("references", "optimize", "sensitivity", "stepsize", "export", "figures", "report")
+STAGES = (
+    "references",
+    "optimize",
+    "sensitivity",
+    "stepsize",
+    "export",
+    "experiment",
+    "figures",
+    "report",
+)
 REFERENCES = {
     "nominal": params.COEFFICIENT_SETS["nominal"],
     "paper-ga": params.COEFFICIENT_SETS["paper-ga"],
@@ -342,6 +351,40 @@ def _export(run: _Run) -> None:
     )
 
 
+def _experiment(run: _Run) -> None:
+    """The study's experiment in simulation: the references and each preset's best optimum."""
+    from baxter_jax.energy import Task
+    from baxter_jax.pipeline import sim_figures
+
+    cfg, task = run.experiment.simulation, run.experiment.task
+    sets = {
+        f"ours {preset} ({METHOD_LABELS[s['best_method']]})": (
+            s["methods"][s["best_method"]]["B"],
+            s["methods"][s["best_method"]]["C"],
+        )
+        for preset, s in run.results.get("optimize", {}).items()
+    }
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="coefficients outside the study's bounds")
+        record = sim_figures.experiment_stage(
+            run.out / "experiment",
+            sets,
+            controllers=cfg.controllers,
+            dt=cfg.dt_s,
+            clearances_m=cfg.clearances_m,
+            task=Task(task.start_deg, task.end_deg, task.t_final_s, task.n_samples),
+            with_fit=cfg.fit_nominal,
+        )
+    run.results["experiment"] = {**record, "folder": "experiment"}
+    ctrl = record["default_controller"]
+    run.log(
+        "experiment: measured energy under "
+        + ctrl
+        + ": "
+        + ", ".join(f"{n} {r[ctrl]['measured_energy_J']:.4f} J" for n, r in record["runs"].items())
+    )
+
+
 def _figures(run: _Run) -> None:
     from baxter_jax.pipeline import figures
 
@@ -411,12 +454,15 @@ STAGE_FUNCTIONS = {
     "sensitivity": _sensitivity,
     "stepsize": _stepsize,
     "export": _export,
+    "experiment": _experiment,
     "figures": _figures,
     "report": _report,
 }
 
 
 def _skipped(experiment: Experiment, stage: str) -> bool:
+    if stage == "experiment":
+        return not experiment.simulation.run
     return (
         stage in ("optimize", "sensitivity", "stepsize") and not getattr(experiment, stage).presets
     )

@@ -20,6 +20,15 @@ def finite_or_none(obj: Any) -> Any:
     return obj
 
 
+def mark_non_finite(record: dict[str, Any]) -> dict[str, Any]:
+    """:func:`finite_or_none` of a record, plus ``"non_finite_replaced": true`` if it changed
+    anything (so a null that stands for NaN or inf is never mistaken for a missing value)."""
+    clean = finite_or_none(record)
+    if json.dumps(clean) != json.dumps(record):
+        clean["non_finite_replaced"] = True
+    return clean
+
+
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     """Write ``text`` to ``path`` so that a reader sees the old file or the whole new one."""
     path = Path(path)
