@@ -496,6 +496,15 @@ class Evaluator:
         report = self.report(B, C, move, gradient=gradient)
         return constrained_objective(report, penalty_weight_J)
 
+    def jit(self, fun: Callable, **jit_kwargs: Any) -> Callable:
+        """``jax.jit(fun)`` with this backend's compiler options (:func:`cpu_compiler_options`).
+
+        XLA options can only be given to a top-level ``jax.jit``: a function of your own that
+        calls this evaluator (MJX on the CPU needs its fusion pass off) is jitted with this,
+        not inside another jit. The default ``rnea`` backend needs no options.
+        """
+        return jax.jit(fun, compiler_options=cpu_compiler_options(self.backend), **jit_kwargs)
+
     # ---- host-side batch entry points --------------------------------------------------------
 
     def evaluate(self, B, C) -> EnergyReport:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +45,7 @@ from baxter_jax.util import sharding
 __all__ = [
     "PRESETS",
     "Formulation",
+    "check_box",
     "constraint_violations",
     "join",
     "make_problem",
@@ -148,10 +150,37 @@ def _chunked(
     return tuple(a[:n] for a in out)
 
 
+def check_box(box: tuple[Any, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """A box of one's own, (lower, upper) of x = (B_1..7, C_1..7), each (14,), validated.
+
+    Raises ``ValueError`` naming the offending entry: not finite, lower >= upper, B <= 0 or
+    C < 2 anywhere in the box (the S-curve is undefined or its acceleration unbounded there).
+    """
+    try:
+        lower, upper = (np.asarray(v, dtype=np.float64) for v in box)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"box must be a pair (lower, upper) of 14 numbers each, got {box!r}"
+        ) from None
+    d = 2 * params.N_JOINTS
+    if lower.shape != (d,) or upper.shape != (d,):
+        raise ValueError(f"box bounds need shape (14,) each, got {lower.shape} and {upper.shape}")
+    for i, name in enumerate(VARIABLE_NAMES):
+        lo, hi = lower[i], upper[i]
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"box: {name} needs finite lower < upper, got [{lo}, {hi}]")
+        if name.startswith("B_") and lo <= 0:
+            raise ValueError(f"box: {name} must stay > 0, got lower bound {lo}")
+        if name.startswith("C_") and lo < 2:
+            raise ValueError(f"box: {name} must stay >= 2, got lower bound {lo}")
+    return lower, upper
+
+
 def make_problem(
     preset: str | Formulation = "paper",
     evaluator: Evaluator | None = None,
     *,
+    box: tuple[Any, Any] | None = None,
     penalty_weight_J: float = PENALTY_WEIGHT_J,
     chunk_size: int | None = None,
     grad_chunk_size: int | None = None,
@@ -169,7 +198,8 @@ def make_problem(
 
     Args:
         preset: 'paper', 'paper-t5', 'strict', or a :class:`Formulation`.
-        evaluator: the model, task and numerics; default ``Evaluator()``.
+        evaluator: the model, task (the move) and numerics; default ``Evaluator()``.
+        box: (lower, upper) of x, each (14,), instead of the preset's box (:func:`check_box`).
         penalty_weight_J: strict penalty weight (ignored when ``preset`` is a Formulation).
         chunk_size, grad_chunk_size: candidates per chunk of ``fun`` / ``value_and_grad``.
     """
@@ -206,10 +236,12 @@ def make_problem(
     def value_and_grad(x: Array) -> tuple[Array, Array]:
         return _chunked(jax.vmap(single_value_and_grad), x, grad_size, evaluator.mesh)
 
-    lower, upper = formulation.bounds()
+    lower, upper = formulation.bounds() if box is None else check_box(box)
     relaxation = None
     if formulation.penalized:  # the same box without the penalty: the energy alone ('paper')
-        relaxation = make_problem("paper", evaluator, chunk_size=size, grad_chunk_size=grad_size)
+        relaxation = make_problem(
+            "paper", evaluator, box=(lower, upper), chunk_size=size, grad_chunk_size=grad_size
+        )
     return BoxProblem(
         lower,
         upper,

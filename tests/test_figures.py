@@ -16,6 +16,7 @@ from conftest import rel_err
 from baxter_jax import Evaluator, Task, params
 from baxter_jax.pipeline import figures
 from baxter_jax.studies.common import evaluator_for
+from baxter_jax.studies.export import export_trajectory
 from baxter_jax.studies.optimization import HISTORY_COLUMNS, optimize
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -46,7 +47,7 @@ def ev_small():
 @pytest.fixture(scope="module")
 def exported(ev_1201, tmp_path_factory):
     stem = tmp_path_factory.mktemp("export") / "sub" / "paper.nominal"
-    record = figures.export_trajectory(ev_1201, *NOMINAL, stem, label="nominal")
+    record = export_trajectory(ev_1201, *NOMINAL, stem, label="nominal")
     with open(stem.with_name("paper.nominal.csv"), newline="") as fh:
         rows = list(csv.reader(fh))
     with open(stem.with_name("paper.nominal.json")) as fh:
@@ -127,7 +128,7 @@ def test_export_json_report_equals_evaluate(exported, ev_1201):
 
 
 def test_export_at_another_rate_resamples(exported, ev_1201, tmp_path):
-    record = figures.export_trajectory(ev_1201, *NOMINAL, tmp_path / "n", rate_hz=2.5)
+    record = export_trajectory(ev_1201, *NOMINAL, tmp_path / "n", rate_hz=2.5)
     table = np.loadtxt(tmp_path / "n.csv", delimiter=",", skiprows=1)
     assert table.shape == (31, 29) and record["n_samples"] == 31
     np.testing.assert_array_equal(table[:, 0], np.arange(31) / 2.5)
@@ -153,13 +154,13 @@ def test_power_plot_energies_are_the_evaluators(exported, ev_1201):
 @pytest.mark.parametrize("rate", [0.0, -100.0, math.nan, math.inf, 7.3, 0.01])
 def test_export_rejects_a_bad_rate(ev_small, tmp_path, rate):
     with pytest.raises(ValueError, match="rate_hz|not a positive integer"):
-        figures.export_trajectory(ev_small, *NOMINAL, tmp_path / "x", rate_hz=rate)
+        export_trajectory(ev_small, *NOMINAL, tmp_path / "x", rate_hz=rate)
     assert not list(tmp_path.iterdir())
 
 
 def test_export_rejects_a_batch(ev_small, tmp_path):
     with pytest.raises(ValueError, match="one coefficient set"):
-        figures.export_trajectory(ev_small, np.full((2, 7), 0.01), np.full((2, 7), 3.0), tmp_path)
+        export_trajectory(ev_small, np.full((2, 7), 0.01), np.full((2, 7), 3.0), tmp_path)
 
 
 def _check_png(path, figsize):

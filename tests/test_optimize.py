@@ -347,3 +347,27 @@ print(json.dumps({{m: [r["best_energy_J"], r["B"], r["C"], r["evaluations"]] for
     for method, (options, budget) in SMALL.items():
         r = optimize(method, "strict", 3, budget, options=options, evaluator=ev32, progress=False)
         assert [r["best_energy_J"], r["B"], r["C"], r["evaluations"]] == without_x64[method], method
+
+
+def test_a_custom_move_and_box_with_a_reference(tmp_path):
+    """Another move (8 s) and a box of one's own: no saving without a reference; with one, the
+    saving against its independently evaluated energy; the best point inside the box; the best
+    trajectory written at 100 Hz."""
+    start = np.array(params.START_DEG) + 5.0
+    end = np.array(params.END_DEG) - 5.0
+    ev = evaluator_for(backend=FAST, n_samples=SAMPLES, start_deg=start, end_deg=end, t_final_s=8.0)
+    lower = np.r_[np.full(7, 0.02), np.full(7, 2.4)]
+    upper = np.r_[np.full(7, 0.06), np.full(7, 3.6)]
+    plain = _run("ga", ev, box=(lower, upper))
+    assert plain["references_J"] == {} and plain["saving_percent"] is None
+    x = np.r_[plain["B"], plain["C"]]
+    assert np.all(x >= lower) and np.all(x <= upper)
+    ref_B, ref_C = np.full(7, 0.04), np.full(7, 3.0)
+    best = _run("ga", ev, box=(lower, upper), reference=(ref_B, ref_C), out_dir=tmp_path / "run")
+    e_ref = float(ev.evaluate(ref_B, ref_C).energy_J)
+    assert best["references_J"] == {"reference": pytest.approx(e_ref, rel=1e-12)}
+    assert best["saving_percent"] == pytest.approx(100 * (1 - best["best_energy_J"] / e_ref))
+    rows = (tmp_path / "run" / "trajectory.csv").read_text().splitlines()
+    assert len(rows) == 1 + 8 * 100 + 1 and rows[0].startswith("t_s,q_S0_rad")
+    with pytest.raises(ValueError, match="box: B_s0 must stay > 0"):
+        _run("ga", ev, box=(np.r_[np.zeros(7), np.full(7, 2.4)], upper))

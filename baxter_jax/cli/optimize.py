@@ -136,15 +136,22 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({**best, **run_info()}))
         return 0
     refs = best["references_J"]
-    print(
-        f"{method} on preset '{preset}', seed {seed}: best energy {best['best_energy_J']:.6f} J "
-        f"({best['saving_vs_nominal_percent']:.3f} % below nominal {refs['nominal']:.6f} J)"
+    saving = (
+        f" ({best['saving_percent']:.3f} % below {best['saving_vs']} "
+        f"{refs[best['saving_vs']]:.6f} J)"
+        if best["saving_percent"] is not None
+        else " (no reference trajectory for this move)"
     )
     print(
-        f"Table 5 in this model: paper-ga {refs['paper-ga']:.6f} J, paper-gs "
-        f"{refs['paper-gs']:.6f} J; beats them: {best['beats']['paper-ga']}, "
-        f"{best['beats']['paper-gs']}"
+        f"{method} on preset '{preset}', seed {seed}: best energy "
+        f"{best['best_energy_J']:.6f} J{saving}"
     )
+    if "paper-ga" in refs:
+        print(
+            f"Table 5 in this model: paper-ga {refs['paper-ga']:.6f} J, paper-gs "
+            f"{refs['paper-gs']:.6f} J; beats them: {best['beats']['paper-ga']}, "
+            f"{best['beats']['paper-gs']}"
+        )
     print("B = " + ", ".join(f"{b:.6g}" for b in best["B"]))
     print("C = " + ", ".join(f"{c:.6g}" for c in best["C"]))
     print(

@@ -1,17 +1,15 @@
-"""The reproduction's figures (matplotlib, Agg backend) and trajectory export for a controller.
+"""The reproduction's figures (matplotlib, Agg backend).
 
 Figure analogues of the study: joint angles and velocities (Figs. 5-6, `plot_trajectories`),
 torques with their limits (Fig. 3, `plot_torques`), instantaneous power (Fig. 13, `plot_power`),
 optimizer convergence (Figs. 4, 9, 15, `plot_convergence`) and energy comparisons
 (`plot_energy_bars`). Every plot is saved at 120 dpi, so a PNG is figsize x 120 pixels.
-`export_trajectory` writes one coefficient set as a JSON summary and a CSV sampled at a fixed rate,
-in radians and SI units, ready for a joint-trajectory controller.
+(The trajectory export is `baxter_jax.studies.export.export_trajectory`.)
 """
 
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 from collections.abc import Mapping
@@ -26,12 +24,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from baxter_jax import params
-from baxter_jax.energy import Evaluator, Task, trapezoid, validate_coefficients
+from baxter_jax.energy import Evaluator, trapezoid, validate_coefficients
+from baxter_jax.studies.export import JOINT_LABELS
 
 __all__ = [
     "CONVERGENCE_COLUMNS",
     "DPI",
-    "export_trajectory",
     "plot_convergence",
     "plot_energy_bars",
     "plot_power",
@@ -40,125 +38,10 @@ __all__ = [
 ]
 
 DPI = 120
-JOINT_LABELS = tuple(name.upper() for name in params.JOINT_NAMES)  # the study's S0 ... W2
 # The history.csv columns (baxter_jax.studies.optimization) that plot_convergence reads.
 CONVERGENCE_COLUMNS = ("best_energy_J", "evaluations", "gradient_evaluations", "wall_s")
-_RATE_TOLERANCE = 1e-9  # relative: t_f * rate_hz must be this close to an integer
 
 Figsize = tuple[float, float]
-
-
-# ---- export ------------------------------------------------------------------------------------
-
-
-def export_trajectory(
-    evaluator: Evaluator,
-    B,
-    C,
-    stem: str | os.PathLike[str],
-    *,
-    rate_hz: float = 100.0,
-    label: str = "",
-) -> dict[str, Any]:
-    """Write one coefficient set as ``<stem>.json`` (summary) and ``<stem>.csv`` (samples).
-
-    B, C: (7,). The CSV has the columns ``t_s``, ``q_<J>_rad``, ``qd_<J>_rad_s``,
-    ``qdd_<J>_rad_s2`` and ``tau_<J>_Nm`` for the joints J = S0 ... W2, one row per sample at
-    exactly ``rate_hz`` from t = 0 to t_f inclusive (t_f * rate_hz must be an integer); the
-    samples come from an Evaluator with the same arm, backend, dtype and task on that grid. The
-    JSON holds the label, B, C, the task, the rate, the CSV's name and columns, and the energy and
-    per-joint report of ``evaluator`` (its own time grid, so the numbers match its ``evaluate``),
-    with its settings.
-
-    Returns the JSON dict.
-    """
-    B, C = validate_coefficients(B, C)
-    if B.shape != (params.N_JOINTS,):
-        raise ValueError(
-            f"export_trajectory takes one coefficient set: B and C (7,), got {B.shape}"
-        )
-    rate = float(rate_hz)
-    task = evaluator.task
-    if not (math.isfinite(rate) and rate > 0):
-        raise ValueError(f"rate_hz must be a positive number of samples per second, got {rate_hz}")
-    intervals = task.t_final_s * rate
-    n_intervals = round(intervals)
-    if n_intervals < 1 or abs(intervals - n_intervals) > _RATE_TOLERANCE * max(1.0, intervals):
-        raise ValueError(
-            f"t_f * rate_hz = {task.t_final_s} s * {rate} Hz = {intervals} is not a positive "
-            "integer: choose a rate that divides the move into whole sample periods"
-        )
-    n_samples = n_intervals + 1
-    if task.n_samples == n_samples:
-        sampler = evaluator
-    else:
-        sampler = Evaluator(
-            Task(task.start_deg, task.end_deg, task.t_final_s, n_samples),
-            evaluator.arm,
-            backend=evaluator.backend,
-            dtype=evaluator.dtype,
-            precision=evaluator.precision,
-            energy_measure=evaluator.energy_measure,
-        )
-    traj = sampler.trajectory(B, C)
-    # k / rate is the correctly rounded sample time (linspace's k * step can be off by an ulp).
-    t = np.arange(n_samples) / rate
-    blocks = {
-        "q": (traj["q_rad"], "rad"),
-        "qd": (traj["qd_rad_s"], "rad_s"),
-        "qdd": (traj["qdd_rad_s2"], "rad_s2"),
-        "tau": (traj["tau_Nm"], "Nm"),
-    }
-    columns = ["t_s"] + [
-        f"{name}_{joint}_{unit}" for name, (_, unit) in blocks.items() for joint in JOINT_LABELS
-    ]
-    table = np.column_stack([t] + [np.asarray(x, np.float64) for x, _ in blocks.values()])
-
-    stem = Path(stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    csv_path = stem.with_name(stem.name + ".csv")
-    with open(csv_path, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(columns)
-        writer.writerows(table.tolist())  # floats as repr: shortest exact round trip
-
-    report = evaluator.evaluate(B[None], C[None])
-    per_joint = {
-        key: np.asarray(getattr(report, key))[0].tolist()
-        for key in (
-            "energy_per_joint_J",
-            "peak_abs_torque_Nm",
-            "peak_abs_velocity_rad_s",
-            "arrival_error_deg",
-        )
-    }
-    flags = {
-        key: bool(np.asarray(getattr(report, key))[0])
-        for key in ("torque_limit_ok", "velocity_limit_ok", "arrival_ok")
-    }
-    record = {
-        "label": label,
-        "B": B.tolist(),
-        "C": C.tolist(),
-        "task": {
-            "start_deg": list(task.start_deg),
-            "end_deg": list(task.end_deg),
-            "t_final_s": task.t_final_s,
-        },
-        "rate_hz": rate,
-        "n_samples": n_samples,
-        "joint_names": list(JOINT_LABELS),
-        "csv_file": csv_path.name,
-        "csv_columns": columns,
-        "energy_J": float(np.asarray(report.energy_J)[0]),
-        **per_joint,
-        **flags,
-        "settings": evaluator.settings(),
-    }
-    with open(stem.with_name(stem.name + ".json"), "w") as fh:
-        json.dump(record, fh, indent=1)
-        fh.write("\n")
-    return record
 
 
 # ---- trajectory plots --------------------------------------------------------------------------

@@ -335,7 +335,7 @@ def _optima(run: _Run) -> dict[str, tuple[str, list[float], list[float]]]:
 
 
 def _export(run: _Run) -> None:
-    from baxter_jax.pipeline.figures import export_trajectory
+    from baxter_jax.studies.export import export_trajectory
 
     folder = run.out / "trajectories"
     folder.mkdir(exist_ok=True)

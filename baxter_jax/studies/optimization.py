@@ -55,9 +55,9 @@ import jax
 import numpy as np
 
 from baxter_jax import params
-from baxter_jax.energy import Evaluator
+from baxter_jax.energy import Evaluator, validate_coefficients
 from baxter_jax.optim import base, cmaes, ga, multistart
-from baxter_jax.problem import PRESETS, VARIABLE_NAMES, Formulation, make_problem
+from baxter_jax.problem import PRESETS, VARIABLE_NAMES, Formulation, check_box, make_problem
 from baxter_jax.studies.common import (
     REFERENCE_SETS,
     evaluate_record,
@@ -65,6 +65,7 @@ from baxter_jax.studies.common import (
     evaluator_for,
     feasible,
 )
+from baxter_jax.studies.export import export_trajectory
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import write_json_atomic, write_text_atomic
 from baxter_jax.util.progress import ProgressBar
@@ -113,12 +114,32 @@ HISTORY_COLUMNS = (
 _PROBLEMS: dict[tuple[int, Formulation], tuple[Evaluator, base.BoxProblem]] = {}
 
 
-def _problem(evaluator: Evaluator, formulation: Formulation) -> base.BoxProblem:
-    """One problem per (evaluator, formulation): jitted optimizer steps are cached per problem."""
-    key = (id(evaluator), formulation)
+def _problem(
+    evaluator: Evaluator, formulation: Formulation, box: tuple[Any, Any] | None = None
+) -> base.BoxProblem:
+    """One problem per (evaluator, formulation, box): jitted optimizer steps are cached per
+    problem."""
+    key = (id(evaluator), formulation, None if box is None else tuple(map(tuple, box)))
     if key not in _PROBLEMS:
-        _PROBLEMS[key] = (evaluator, make_problem(formulation, evaluator))
+        _PROBLEMS[key] = (evaluator, make_problem(formulation, evaluator, box=box))
     return _PROBLEMS[key][1]
+
+
+def _study_move(task: Any) -> bool:
+    """Whether a task is the study's move (start, end, t_f), where Table 4/5 are references."""
+    return (
+        tuple(task.start_deg) == params.START_DEG
+        and tuple(task.end_deg) == params.END_DEG
+        and task.t_final_s == params.T_FINAL_S
+    )
+
+
+def _task_record(task: Any) -> dict[str, Any]:
+    return {
+        "start_deg": list(task.start_deg),
+        "end_deg": list(task.end_deg),
+        "t_final_s": task.t_final_s,
+    }
 
 
 def _json_normal(obj: Any) -> Any:
@@ -193,6 +214,8 @@ def optimize(
     *,
     options: dict[str, Any] | None = None,
     evaluator: Evaluator | None = None,
+    box: tuple[Any, Any] | None = None,
+    reference: tuple[Any, Any] | None = None,
     penalty_weight_J: float | None = None,
     max_steps: int | None = None,
     out_dir: str | os.PathLike[str] | None = None,
@@ -209,7 +232,12 @@ def optimize(
         budget: cap on evaluations (gradients count as evaluations), or None for the method's
             default budget (module docstring).
         options: overrides of the method's Config fields (e.g. ``{"population_size": 40}``).
-        evaluator: model, task and numerics; default :func:`evaluator_for` () (1201 samples).
+        evaluator: model, task (the move) and numerics; default :func:`evaluator_for` ()
+            (the study's move, 1201 samples).
+        box: (lower, upper) of x = (B, C), each (14,), instead of the preset's box.
+        reference: (B, C) of a trajectory of this move to report the saving against. The
+            study's nominal and Table 5 sets are references only on the study's own move;
+            on another move without ``reference`` no saving is reported.
         penalty_weight_J: strict penalty weight (default :data:`problem.PENALTY_WEIGHT_J`).
         max_steps: stop after this many steps in total (as a kill would); resume to finish.
         out_dir: results folder (created; must not already hold a run).
@@ -220,8 +248,10 @@ def optimize(
 
     Returns:
         dict with best_energy_J, B, C, evaluations, gradient_evaluations, wall_s,
-        feasible_strict, report (the `evaluate --json` fields), references_J, ... (and minima
-        for multistart).
+        feasible_strict, report (the `evaluate --json` fields), references_J,
+        saving_percent (vs the reference or the nominal, None without one), ... (and minima
+        for multistart). With ``out_dir``, the best trajectory is also written at 100 Hz as
+        ``trajectory.csv`` / ``trajectory.json`` (:func:`~baxter_jax.studies.export.export_trajectory`).
     """
     t_start = time.perf_counter()
     if method not in METHODS:
@@ -242,6 +272,12 @@ def optimize(
     )
     config = optimizer_config(method, budget, options)
     evaluator = evaluator or evaluator_for()
+    if box is not None:
+        box = tuple(b.tolist() for b in check_box(box))
+    if reference is not None:
+        reference = tuple(v.tolist() for v in validate_coefficients(*reference))
+        if len(reference[0]) != params.N_JOINTS:
+            raise ValueError("reference must be one coefficient set (B, C), 7 values each")
     identity = _json_normal(
         {
             "method": method,
@@ -251,6 +287,9 @@ def optimize(
             "optimizer_config": dataclasses.asdict(config),
             "penalty_weight_J": formulation.penalty_weight_J if formulation.penalized else None,
             "model": evaluator.settings(),
+            **({"task": _task_record(evaluator.task)} if not _study_move(evaluator.task) else {}),
+            **({"box": list(box)} if box is not None else {}),
+            **({"reference": list(reference)} if reference is not None else {}),
         }
     )
 
@@ -289,7 +328,7 @@ def optimize(
         os.makedirs(out_dir, exist_ok=True)
         stored = {"run": identity, "parts": []}
 
-    problem = _problem(evaluator, formulation)
+    problem = _problem(evaluator, formulation, box)
     module = METHODS[method]
     total = _total_steps(method, config)
     steps = total if max_steps is None else min(total, max_steps)
@@ -352,14 +391,23 @@ def optimize(
     # The report: an independent host-side evaluation of the best point and the references.
     x = np.asarray(result.x, np.float64)
     B, C = x[:7], x[7:]
-    refs = [params.COEFFICIENT_SETS[name] for name in REFERENCE_SETS]
+    ref_sets = (
+        {name: params.COEFFICIENT_SETS[name] for name in REFERENCE_SETS}
+        if _study_move(evaluator.task)
+        else {}
+    )
+    if reference is not None:
+        ref_sets["reference"] = reference
+    refs = list(ref_sets.values())
     minima = list(getattr(result, "minima", ()))
     rows_B = np.array([B] + [r[0] for r in refs] + [m.x[:7] for m in minima])
     rows_C = np.array([C] + [r[1] for r in refs] + [m.x[7:] for m in minima])
     reports = evaluate_rows(evaluator, rows_B, rows_C)
     record = evaluate_record(evaluator, B, C, report=type(reports)(*(f[0] for f in reports)))
-    references = {name: float(reports.energy_J[1 + i]) for i, name in enumerate(REFERENCE_SETS)}
+    references = {name: float(reports.energy_J[1 + i]) for i, name in enumerate(ref_sets)}
     energy = record["energy_J"]
+    baseline = "reference" if reference is not None else "nominal"
+    saving = 100.0 * (1.0 - energy / references[baseline]) if baseline in references else None
     wall_s = wall_before + time.perf_counter() - t_start
     best = {
         "method": method,
@@ -381,7 +429,9 @@ def optimize(
         "complete": bool(complete),
         "wall_s": wall_s,
         "references_J": references,
-        "saving_vs_nominal_percent": 100.0 * (1.0 - energy / references["nominal"]),
+        "saving_percent": saving,
+        "saving_vs": baseline if saving is not None else None,
+        "saving_vs_nominal_percent": saving if baseline == "nominal" else None,
         "beats": {name: bool(energy < e) for name, e in references.items()},
         "report": record,
         "out_dir": out_dir,
@@ -407,6 +457,9 @@ def optimize(
     if out_dir is not None:
         _write_history(os.path.join(out_dir, "history.csv"), history)
         write_json_atomic(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
+        export_trajectory(
+            evaluator, B, C, os.path.join(out_dir, "trajectory"), label=f"{label}: best"
+        )
         write_json_atomic(os.path.join(out_dir, "best.json"), best)
         if method == "multistart":
             write_json_atomic(os.path.join(out_dir, "minima.json"), best["minima"])
