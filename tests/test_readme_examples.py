@@ -21,6 +21,7 @@ def test_the_section_has_its_examples():
 
 @pytest.mark.parametrize("index", range(len(_blocks())))
 def test_readme_example_runs(index, capsys):
-    exec(compile(_blocks()[index], f"README example {index + 1}", "exec"), {})
+    code = compile(_blocks()[index], f"README example {index + 1}", "exec")
+    exec(code, {})  # noqa: S102 -- running the README's own examples is the test
     printed = capsys.readouterr().out.split()
     assert printed and "nan" not in " ".join(printed).lower()
