@@ -1,0 +1,956 @@
+"""Amortized trajectory policy: a small MLP maps a move (start, end angles, t_f) to (B, C).
+
+The policy is trained with optax on the differentiable constrained objective
+(:meth:`~baxter_jax.energy.Evaluator.objective`: energy plus the strict penalty) over random
+moves, and judged on held-out moves against a per-move optimum (docs/learning.md).
+
+**The box for other durations.** The study's box (Eqs. 11-15) was made for t_f = 12 s. The
+policy uses it in *normalized time* (``box = "normalized"``, the default): it outputs
+(B~, C) inside the study's box and B = B~ (12 s / t_f)^C, so that B t_f^C = B~ (12 s)^C. The
+trajectory at t_f is then the 12-s trajectory of (B~, C) played at the speed 12 / t_f:
+theta(t) = A tanh(B~ (12 t / t_f)^C) + D. Every duration gets the same family of shapes, the
+same fraction of the move left at t_f (the arrival constraint reads the same at every t_f) and
+the same position of the box's slow corner on the arrival boundary. With the study's box as it
+is (``box = "study"``), a short move cannot arrive from the lower part of the box (at 6 s,
+B t_f^C is 8-16 times smaller than at 12 s) and a long move cannot use its extra time
+(at 14 s the slowest S-curve of the box has arrived long before t_f). At t_f = 12 s both
+boxes are the same. :func:`compare_boxes` measures both on the same moves (summary.json).
+
+**Strictly inside.** Each output is ``lo + (hi - lo) (m + (1 - 2 m) sigmoid(z))`` with
+``m = INSIDE_MARGIN``: never on a bound (also in float32), and the gradient never vanishes.
+
+**The per-move optimum** (:func:`optimize_moves`): a batched multistart projected Adam in the
+same box, all (move, start) lanes at once under one ``jit``: uniform starts in the box, the
+energy alone first (the relaxation, as the project's multistart does), then the constrained
+objective from there, the best lane per move by its constrained objective at 1201 samples.
+:func:`reference_optimum` runs the project's multistart (:mod:`baxter_jax.optim.multistart`,
+the runner's default budget for ``strict``) on one move, to measure the batched optimizer's gap.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+import os
+import time
+import tomllib
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import Array
+
+from baxter_jax import params
+from baxter_jax.energy import Evaluator, Move, Task
+from baxter_jax.optim import BoxProblem, load_state, multistart, save_state
+from baxter_jax.optim import run as run_optimizer
+from baxter_jax.physics.dynamics import BACKENDS
+from baxter_jax.problem import SCALE
+from baxter_jax.studies.optimization import DEFAULT_OPTIONS
+from baxter_jax.util.info import run_info
+from baxter_jax.util.io import write_json_atomic, write_text_atomic
+
+__all__ = [
+    "BOXES",
+    "INSIDE_MARGIN",
+    "T_REFERENCE_S",
+    "HeldoutConfig",
+    "LearnConfig",
+    "MoveDistribution",
+    "Policy",
+    "PolicyConfig",
+    "TrainConfig",
+    "box_coefficients",
+    "compare_boxes",
+    "load_config",
+    "load_policy",
+    "optimize_moves",
+    "reference_optimum",
+    "run_learn",
+    "train",
+]
+
+T_REFERENCE_S = params.T_FINAL_S  # the duration the study's box was made for
+BOXES = ("normalized", "study")
+ACTIVATIONS: dict[str, Callable[[Array], Array]] = {
+    "silu": jax.nn.silu,
+    "tanh": jnp.tanh,
+    "relu": jax.nn.relu,
+}
+DTYPES = ("float32", "float64")
+INSIDE_MARGIN = 1e-4  # share of the box width kept free at each bound
+CHECKPOINT = "checkpoint"
+N = params.N_JOINTS
+
+
+# ---- configuration ---------------------------------------------------------------------------
+
+
+def _fail(where: str, message: str) -> ValueError:
+    return ValueError(f"config: {where}: {message}")
+
+
+def _int(where: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise _fail(where, f"expected an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def _float(where: str, value: Any, low: float, high: float = math.inf, *, open_low=True) -> float:
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+    if ok:
+        ok = (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        lo_b = "(" if open_low else "["
+        raise _fail(where, f"expected a number in {lo_b}{low}, {high}], got {value!r}")
+    return float(value)
+
+
+def _choice(where: str, value: Any, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise _fail(where, f"expected one of {list(allowed)}, got {value!r}")
+    return value
+
+
+class _Section:
+    """A table of the TOML config: ``from_dict`` rejects unknown keys, naming them."""
+
+    SECTION: ClassVar[str] = ""
+
+    @classmethod
+    def from_dict(cls, values: Any) -> Any:
+        if not isinstance(values, Mapping):
+            raise _fail(cls.SECTION, f"expected a table, got {values!r}")
+        allowed = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+        unknown = sorted(set(values) - set(allowed))
+        if unknown:
+            where = ", ".join(f"{cls.SECTION}.{k}" for k in unknown)
+            raise _fail(where, f"unknown key; allowed: {allowed}")
+        return cls(**values)
+
+    def _where(self, name: str) -> str:
+        return f"{self.SECTION}.{name}"
+
+
+@dataclasses.dataclass(frozen=True)
+class MoveDistribution(_Section):
+    """Random moves: start and end angles independent and uniform in each joint's range shrunk by
+    ``range_shrink`` (a share of the width, half of it at each end), t_f uniform in
+    [t_final_min_s, t_final_max_s] s."""
+
+    SECTION: ClassVar[str] = "moves"
+    range_shrink: float = 0.1
+    t_final_min_s: float = 6.0
+    t_final_max_s: float = 14.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self,
+            "range_shrink",
+            _float(self._where("range_shrink"), self.range_shrink, 0.0, 0.99, open_low=False),
+        )
+        lo = _float(self._where("t_final_min_s"), self.t_final_min_s, 0.0)
+        hi = _float(self._where("t_final_max_s"), self.t_final_max_s, 0.0)
+        if hi < lo:
+            raise _fail(self._where("t_final_max_s"), f"must be >= t_final_min_s ({lo}), got {hi}")
+        object.__setattr__(self, "t_final_min_s", lo)
+        object.__setattr__(self, "t_final_max_s", hi)
+
+    def joint_bounds_deg(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (7,) in degrees: the joint ranges shrunk by ``range_shrink``."""
+        lo, hi = (np.array(v) for v in zip(*params.JOINT_RANGE_DEG, strict=True))
+        margin = 0.5 * self.range_shrink * (hi - lo)
+        return lo + margin, hi - margin
+
+    def sample(self, key: Array, n: int, dtype: Any = jnp.float32) -> Move:
+        """n random moves (a :class:`Move` of shapes (n, 7), (n, 7), (n,)); jit-traceable."""
+        lo, hi = (jnp.asarray(v, dtype) for v in self.joint_bounds_deg())
+        k_start, k_end, k_t = jax.random.split(key, 3)
+        start = jax.random.uniform(k_start, (n, N), dtype, lo, hi)
+        end = jax.random.uniform(k_end, (n, N), dtype, lo, hi)
+        t_f = jax.random.uniform(k_t, (n,), dtype, self.t_final_min_s, self.t_final_max_s)
+        return Move(start, end, t_f)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig(_Section):
+    """The MLP: hidden layer widths, activation, and the box of its outputs (see the module)."""
+
+    SECTION: ClassVar[str] = "policy"
+    hidden: tuple[int, ...] = (128, 128, 128)
+    activation: str = "silu"
+    box: str = "normalized"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.hidden, str) or not isinstance(self.hidden, (list, tuple)):
+            raise _fail(self._where("hidden"), f"expected a list of widths, got {self.hidden!r}")
+        widths = tuple(_int(self._where("hidden"), w, 1) for w in self.hidden)
+        if not widths:
+            raise _fail(self._where("hidden"), "needs at least one hidden layer")
+        object.__setattr__(self, "hidden", widths)
+        _choice(self._where("activation"), self.activation, tuple(ACTIVATIONS))
+        _choice(self._where("box"), self.box, BOXES)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig(_Section):
+    """Adam with linear warm-up and cosine decay to ``final_lr_fraction * learning_rate``,
+    gradients clipped to a global norm of ``clip_norm``; a fresh batch of random moves per step;
+    ``n_samples`` time samples per trajectory (also for the per-move optimum's gradients)."""
+
+    SECTION: ClassVar[str] = "train"
+    steps: int = 4000
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    warmup_steps: int = 100
+    final_lr_fraction: float = 0.01
+    clip_norm: float = 1.0
+    n_samples: int = params.N_SAMPLES
+    penalty_weight_J: float = params.PENALTY_WEIGHT_J
+    checkpoint_every: int = 200
+
+    def __post_init__(self) -> None:
+        w = self._where
+        _int(w("steps"), self.steps, 1)
+        _int(w("batch_size"), self.batch_size, 1)
+        _float(w("learning_rate"), self.learning_rate, 0.0)
+        _int(w("warmup_steps"), self.warmup_steps, 0)
+        if self.warmup_steps >= self.steps:
+            raise _fail(w("warmup_steps"), f"must be < steps ({self.steps})")
+        _float(w("final_lr_fraction"), self.final_lr_fraction, 0.0, 1.0, open_low=False)
+        _float(w("clip_norm"), self.clip_norm, 0.0)
+        _int(w("n_samples"), self.n_samples, 2)
+        _float(w("penalty_weight_J"), self.penalty_weight_J, 0.0)
+        _int(w("checkpoint_every"), self.checkpoint_every, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldoutConfig(_Section):
+    """Held-out moves and their per-move optimum (see :func:`optimize_moves`).
+
+    n_moves: held-out moves (same distribution, their own key); starts: lanes per move;
+    relaxed_iterations / strict_iterations: projected-Adam iterations on the energy alone, then
+    on the constrained objective; learning_rate: Adam step in units of the box width;
+    reference_moves: the first k held-out moves also solved by the project's multistart;
+    box_comparison_moves: moves at each of t_f = t_final_min_s and t_final_max_s solved in both
+    boxes (0 skips it).
+    """
+
+    SECTION: ClassVar[str] = "heldout"
+    n_moves: int = 128
+    starts: int = 32
+    relaxed_iterations: int = 200
+    strict_iterations: int = 300
+    learning_rate: float = 0.02
+    reference_moves: int = 4
+    box_comparison_moves: int = 16
+
+    def __post_init__(self) -> None:
+        w = self._where
+        _int(w("n_moves"), self.n_moves, 1)
+        _int(w("starts"), self.starts, 1)
+        _int(w("relaxed_iterations"), self.relaxed_iterations, 0)
+        _int(w("strict_iterations"), self.strict_iterations, 1)
+        _float(w("learning_rate"), self.learning_rate, 0.0, 1.0)
+        _int(w("reference_moves"), self.reference_moves, 0)
+        if self.reference_moves > self.n_moves:
+            raise _fail(w("reference_moves"), f"must be <= n_moves ({self.n_moves})")
+        _int(w("box_comparison_moves"), self.box_comparison_moves, 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnConfig:
+    """The whole run: seed, numerics, moves, policy, training, held-out evaluation."""
+
+    name: str = "learn"
+    seed: int = 0
+    backend: str = "rnea"
+    dtype: str = "float32"
+    moves: MoveDistribution = MoveDistribution()
+    policy: PolicyConfig = PolicyConfig()
+    train: TrainConfig = TrainConfig()
+    heldout: HeldoutConfig = HeldoutConfig()
+
+    SECTIONS: ClassVar[dict[str, type]] = {
+        "moves": MoveDistribution,
+        "policy": PolicyConfig,
+        "train": TrainConfig,
+        "heldout": HeldoutConfig,
+    }
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise _fail("name", f"expected a non-empty string, got {self.name!r}")
+        _int("seed", self.seed, 0)
+        _choice("backend", self.backend, BACKENDS)
+        _choice("dtype", self.dtype, DTYPES)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> LearnConfig:
+        """Build from a (TOML) mapping; unknown keys and bad values raise naming the key."""
+        allowed = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(values) - set(allowed))
+        if unknown:
+            raise _fail(", ".join(unknown), f"unknown key; allowed: {allowed}")
+        kwargs = dict(values)
+        for name, section in cls.SECTIONS.items():
+            if name in kwargs:
+                kwargs[name] = section.from_dict(kwargs[name])
+        return cls(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (JSON/TOML): what config.json stores and a resume compares."""
+        return dataclasses.asdict(self)
+
+
+def _merge(base: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merge(dict(out[key]), value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_config(path: str | os.PathLike[str], quick: bool = False) -> LearnConfig:
+    """Read a TOML config; ``quick``: apply its ``[quick]`` table of overrides (same keys)."""
+    with open(path, "rb") as fh:
+        data = tomllib.load(fh)
+    overrides = data.pop("quick", None)
+    if quick:
+        if overrides is None:
+            raise _fail("quick", f"{path} has no [quick] table of overrides")
+        data = _merge(data, overrides)
+    return LearnConfig.from_dict(data)
+
+
+# ---- the box and the policy ------------------------------------------------------------------
+
+
+def _study_box(dtype: Any) -> tuple[Array, Array, Array, Array]:
+    return tuple(jnp.asarray(v, dtype) for v in params.box_bounds("paper"))  # type: ignore[return-value]
+
+
+def box_coefficients(u_B: Array, u_C: Array, t_final_s: Array, box: str) -> tuple[Array, Array]:
+    """(B, C) (..., 7) in the study's convention (t in s) of unit box coordinates u in [0, 1].
+
+    ``box="study"``: B and C in the study's box; ``"normalized"``: (B~, C) in it and
+    B = B~ (12 s / t_f)^C. t_final_s: (...) in s.
+    """
+    b_lo, b_hi, c_lo, c_hi = _study_box(u_B.dtype)
+    C = c_lo + (c_hi - c_lo) * u_C
+    B = b_lo + (b_hi - b_lo) * u_B
+    if box == "normalized":
+        B = B * (T_REFERENCE_S / jnp.asarray(t_final_s, u_B.dtype)[..., None]) ** C
+    return B, C
+
+
+def box_units(B: Array, C: Array, t_final_s: Array, box: str) -> tuple[Array, Array]:
+    """The inverse of :func:`box_coefficients`: unit coordinates (u_B, u_C) of (B, C)."""
+    b_lo, b_hi, c_lo, c_hi = _study_box(jnp.result_type(B))
+    if box == "normalized":
+        B = B * (jnp.asarray(t_final_s)[..., None] / T_REFERENCE_S) ** C
+    return (B - b_lo) / (b_hi - b_lo), (C - c_lo) / (c_hi - c_lo)
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """The MLP policy (immutable model; its parameters are a separate pytree).
+
+    Inputs (22 features): start and end angles scaled to [-1, 1] by the joint ranges, their
+    difference, and t_f scaled to [-1, 1] over the distribution's range. Outputs: 14 logits
+    -> unit coordinates strictly inside (0, 1) -> (B, C) in the policy's box.
+    """
+
+    config: PolicyConfig = PolicyConfig()
+    moves: MoveDistribution = MoveDistribution()
+
+    N_FEATURES: ClassVar[int] = 3 * N + 1
+
+    def init(self, key: Array, dtype: Any = jnp.float32) -> dict[str, list[dict[str, Array]]]:
+        """Parameters: LeCun-normal hidden layers, zero biases; a zero output layer, so that
+        every move starts at the middle of the box."""
+        widths = (self.N_FEATURES, *self.config.hidden)
+        keys = jax.random.split(key, len(widths))
+        layers = []
+        for k, (n_in, n_out) in zip(keys, zip(widths[:-1], widths[1:])):
+            w = jax.random.normal(k, (n_in, n_out), dtype) / math.sqrt(n_in)
+            layers.append({"w": w, "b": jnp.zeros(n_out, dtype)})
+        layers.append({"w": jnp.zeros((widths[-1], 2 * N), dtype), "b": jnp.zeros(2 * N, dtype)})
+        return {"layers": layers}
+
+    def features(self, move: Move) -> Array:
+        """(..., 22) normalized inputs of a move."""
+        dtype = jnp.result_type(move.start_deg)
+        lo, hi = (jnp.asarray(v, dtype) for v in zip(*params.JOINT_RANGE_DEG, strict=True))
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        start = (move.start_deg - mid) / half
+        end = (move.end_deg - mid) / half
+        t_lo, t_hi = self.moves.t_final_min_s, self.moves.t_final_max_s
+        t_half = max(0.5 * (t_hi - t_lo), 1e-3)
+        t = (jnp.asarray(move.t_final_s, dtype) - 0.5 * (t_lo + t_hi)) / t_half
+        start, end = jnp.broadcast_arrays(start, end)
+        t = jnp.broadcast_to(t[..., None], start.shape[:-1] + (1,))
+        return jnp.concatenate([start, end, end - start, t], axis=-1)
+
+    def units(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
+        """Unit box coordinates (u_B, u_C), each (..., 7) strictly inside (0, 1)."""
+        act = ACTIVATIONS[self.config.activation]
+        h = self.features(move)
+        *hidden, last = net["layers"]
+        for layer in hidden:
+            h = act(h @ layer["w"] + layer["b"])
+        z = h @ last["w"] + last["b"]
+        u = INSIDE_MARGIN + (1.0 - 2.0 * INSIDE_MARGIN) * jax.nn.sigmoid(z)
+        return u[..., :N], u[..., N:]
+
+    def __call__(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
+        """(B, C), each (..., 7), in the study's convention (t in s), inside the policy's box."""
+        u_B, u_C = self.units(net, move)
+        return box_coefficients(u_B, u_C, move.t_final_s, self.config.box)
+
+
+def policy_of(config: LearnConfig) -> Policy:
+    return Policy(config.policy, config.moves)
+
+
+def _evaluator(config: LearnConfig, n_samples: int) -> Evaluator:
+    return Evaluator(Task(n_samples=n_samples), backend=config.backend, dtype=config.dtype)
+
+
+def _jdtype(config: LearnConfig) -> Any:
+    return jnp.float64 if config.dtype == "float64" else jnp.float32
+
+
+# ---- training --------------------------------------------------------------------------------
+
+
+def optimizer_of(train: TrainConfig) -> optax.GradientTransformation:
+    """Gradient clipping then Adam on a warm-up + cosine schedule."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=train.learning_rate,
+        warmup_steps=train.warmup_steps,
+        decay_steps=train.steps,
+        end_value=train.learning_rate * train.final_lr_fraction,
+    )
+    return optax.chain(optax.clip_by_global_norm(train.clip_norm), optax.adam(schedule))
+
+
+def training_loss(
+    policy: Policy, evaluator: Evaluator, penalty_weight_J: float
+) -> Callable[[Any, Move], Array]:
+    """loss(net, moves) -> () J: the mean constrained objective of the policy's trajectories."""
+
+    def loss(net: Any, moves: Move) -> Array:
+        B, C = policy(net, moves)
+        values = evaluator.objective(B, C, moves, penalty_weight_J=penalty_weight_J, gradient=True)
+        return jnp.mean(values)
+
+    return loss
+
+
+def _keys(seed: int) -> dict[str, Array]:
+    root = jax.random.PRNGKey(seed)
+    names = ("init", "train", "heldout", "optimum", "boxes", "reference")
+    return dict(zip(names, jax.random.split(root, len(names))))
+
+
+def _initial_state(config: LearnConfig) -> dict[str, Any]:
+    policy = policy_of(config)
+    net = policy.init(_keys(config.seed)["init"], _jdtype(config))
+    steps = config.train.steps
+    return {
+        "net": net,
+        "opt": optimizer_of(config.train).init(net),
+        "step": np.zeros((), np.int32),
+        "loss_J": np.full(steps, np.nan, np.dtype(config.dtype)),
+        "wall_s": np.zeros(steps, np.dtype(config.dtype)),
+    }
+
+
+def _save_checkpoint(folder: Path, state: dict[str, Any]) -> None:
+    (folder / CHECKPOINT).mkdir(exist_ok=True)
+    save_state(folder / CHECKPOINT / "train_state.npz", state)
+    write_json_atomic(
+        folder / CHECKPOINT / "progress.json",
+        {"step": int(state["step"]), "loss_J": float(state["loss_J"][int(state["step"]) - 1])},
+    )
+
+
+def train(
+    config: LearnConfig,
+    folder: str | os.PathLike[str] | None = None,
+    *,
+    max_steps: int | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Train the policy; resumes from ``folder/checkpoint`` when it holds one.
+
+    Step k draws its moves from ``fold_in(key, k)``, so a resumed run is bitwise the
+    uninterrupted one (on the CPU). ``max_steps``: stop after that many steps in all (as a kill
+    would; train again on the folder to finish). Returns the state: ``net`` (the parameters),
+    ``opt``, ``step``, ``loss_J`` (steps,) mean constrained objective per step (J, NaN where not
+    run), ``wall_s`` (steps,) cumulative training wall time (s).
+    """
+    folder = None if folder is None else Path(folder)
+    state = _initial_state(config)
+    ckpt = None if folder is None else folder / CHECKPOINT / "train_state.npz"
+    if ckpt is not None and ckpt.exists():
+        state = load_state(ckpt, state)
+        state["loss_J"], state["wall_s"] = np.array(state["loss_J"]), np.array(state["wall_s"])
+    policy = policy_of(config)
+    evaluator = _evaluator(config, config.train.n_samples)
+    loss = training_loss(policy, evaluator, config.train.penalty_weight_J)
+    tx = optimizer_of(config.train)
+    key = _keys(config.seed)["train"]
+    batch, dtype = config.train.batch_size, _jdtype(config)
+
+    @jax.jit
+    def step_fn(net, opt, k):
+        moves = config.moves.sample(jax.random.fold_in(key, k), batch, dtype)
+        value, grads = jax.value_and_grad(loss)(net, moves)
+        updates, opt = tx.update(grads, opt, net)
+        return optax.apply_updates(net, updates), opt, value
+
+    total = config.train.steps if max_steps is None else min(max_steps, config.train.steps)
+    start = int(state["step"])
+    wall0 = float(state["wall_s"][start - 1]) if start else 0.0
+    net, opt = state["net"], state["opt"]
+    t0 = time.perf_counter()
+    for k in range(start, total):
+        net, opt, value = step_fn(net, opt, jnp.int32(k))
+        state["loss_J"][k] = float(value)
+        state["wall_s"][k] = wall0 + time.perf_counter() - t0
+        done = k + 1
+        if folder is not None and (done % config.train.checkpoint_every == 0 or done == total):
+            _save_checkpoint(folder, {**state, "net": net, "opt": opt, "step": np.int32(done)})
+        if log is not None and (done % max(1, config.train.steps // 20) == 0 or done == total):
+            log(f"step {done}/{config.train.steps}: mean objective {float(value):.4f} J")
+    state.update(net=net, opt=opt, step=np.int32(max(start, total)))
+    return state
+
+
+# ---- per-move optima -------------------------------------------------------------------------
+
+
+def _lane_objectives(
+    evaluator: Evaluator, u: Array, moves: Move, box: str, weight: float, relaxed: bool = False
+) -> Array:
+    B, C = box_coefficients(u[..., :N], u[..., N:], moves.t_final_s, box)
+    if relaxed:
+        return evaluator.energy(B, C, moves, gradient=True)
+    return evaluator.objective(B, C, moves, penalty_weight_J=weight, gradient=True)
+
+
+def optimize_moves(
+    evaluator: Evaluator,
+    final_evaluator: Evaluator,
+    moves: Move,
+    key: Array,
+    *,
+    box: str = "normalized",
+    starts: int = 32,
+    relaxed_iterations: int = 200,
+    strict_iterations: int = 300,
+    learning_rate: float = 0.02,
+    penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+) -> dict[str, Array]:
+    """Per-move optima of M moves ((M, 7), (M, 7), (M,)): batched multistart projected Adam.
+
+    ``starts`` lanes per move, uniform in the box (unit coordinates), all M x starts lanes in one
+    jitted computation: ``relaxed_iterations`` of projected Adam (step ``learning_rate`` of the
+    box width, cosine decay) on the energy alone, then ``strict_iterations`` on the constrained
+    objective from there; gradients with ``evaluator``'s samples. The best lane of each move is
+    chosen by its constrained objective under ``final_evaluator`` (1201 samples). Returns B, C
+    (M, 7) and objective_J (M,).
+    """
+    dtype = jnp.result_type(moves.start_deg)
+    n_moves = moves.t_final_s.shape[0]
+    lanes = Move(moves.start_deg[:, None, :], moves.end_deg[:, None, :], moves.t_final_s[:, None])
+
+    def stage(u: Array, n: int, relaxed: bool) -> Array:
+        if n == 0:
+            return u
+        tx = optax.adam(optax.cosine_decay_schedule(learning_rate, n, alpha=0.01))
+
+        def total(v: Array) -> Array:
+            values = _lane_objectives(evaluator, v, lanes, box, penalty_weight_J, relaxed)
+            return jnp.sum(jnp.where(jnp.isfinite(values), values, 0.0))
+
+        def body(carry, _):
+            v, opt = carry
+            g = jax.grad(total)(v)
+            updates, opt = tx.update(jnp.where(jnp.isfinite(g), g, 0.0), opt)
+            return (jnp.clip(v + updates, 0.0, 1.0), opt), None
+
+        return jax.lax.scan(body, (u, tx.init(u)), None, length=n)[0][0]
+
+    @jax.jit
+    def solve(key: Array) -> dict[str, Array]:
+        u = jax.random.uniform(key, (n_moves, starts, 2 * N), dtype)
+        u = stage(u, relaxed_iterations, relaxed=True)
+        u = stage(u, strict_iterations, relaxed=False)
+        values = _lane_objectives(final_evaluator, u, lanes, box, penalty_weight_J)
+        values = jnp.where(jnp.isfinite(values), values, jnp.inf)
+        best = jnp.argmin(values, axis=1)
+        u_best = jnp.take_along_axis(u, best[:, None, None], axis=1)[:, 0]
+        B, C = box_coefficients(u_best[:, :N], u_best[:, N:], moves.t_final_s, box)
+        return {"B": B, "C": C, "objective_J": jnp.min(values, axis=1)}
+
+    return solve(key)
+
+
+def reference_optimum(
+    evaluator: Evaluator,
+    start_deg: np.ndarray,
+    end_deg: np.ndarray,
+    t_final_s: float,
+    *,
+    box: str = "normalized",
+    seed: int = 0,
+    penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The project's multistart (the runner's default ``strict`` budget) on one move, over
+    (B~, C) in the study's box (B = B~ under ``box="study"``). Returns B, C (7,) each."""
+    dtype = _jdtype_of(evaluator)
+    move = Move(
+        jnp.asarray(start_deg, dtype), jnp.asarray(end_deg, dtype), jnp.asarray(t_final_s, dtype)
+    )
+    b_lo, b_hi, c_lo, c_hi = params.box_bounds("paper")
+    lower, upper = np.concatenate([b_lo, c_lo]), np.concatenate([b_hi, c_hi])
+
+    def coefficients(x: Array) -> tuple[Array, Array]:
+        u_B = (x[..., :N] - b_lo) / (b_hi - b_lo)
+        u_C = (x[..., N:] - c_lo) / (c_hi - c_lo)
+        return box_coefficients(u_B.astype(dtype), u_C.astype(dtype), move.t_final_s, box)
+
+    def objective(x: Array) -> Array:
+        return evaluator.objective(*coefficients(x), move, penalty_weight_J=penalty_weight_J)
+
+    def energy(x: Array) -> Array:
+        return evaluator.energy(*coefficients(x), move)
+
+    relaxation = BoxProblem(lower, upper, energy, scale=SCALE, dtype=evaluator.dtype)
+    problem = BoxProblem(
+        lower, upper, objective, scale=SCALE, relaxation=relaxation, dtype=evaluator.dtype
+    )
+    config = multistart.Config.from_dict(DEFAULT_OPTIONS["multistart"])
+    steps = -(-config.max_iterations // config.iterations_per_step)
+    out = run_optimizer(multistart, jax.random.PRNGKey(seed), problem, config, max_steps=steps)
+    B, C = coefficients(jnp.asarray(out.result.x, dtype))
+    return np.asarray(B), np.asarray(C)
+
+
+def _jdtype_of(evaluator: Evaluator) -> Any:
+    return jnp.float64 if evaluator.dtype == "float64" else jnp.float32
+
+
+def _timed(fn: Callable[[], Any], repeats: int = 1) -> tuple[Any, float]:
+    """(result, wall s per call) of ``fn`` run ``repeats`` times after one untimed warm-up."""
+    out = jax.block_until_ready(fn())
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = jax.block_until_ready(fn())
+    return out, (time.perf_counter() - t0) / repeats
+
+
+def _optimum_kwargs(config: LearnConfig) -> dict[str, Any]:
+    h = config.heldout
+    return {
+        "starts": h.starts,
+        "relaxed_iterations": h.relaxed_iterations,
+        "strict_iterations": h.strict_iterations,
+        "learning_rate": h.learning_rate,
+        "penalty_weight_J": config.train.penalty_weight_J,
+    }
+
+
+def compare_boxes(config: LearnConfig) -> list[dict[str, Any]]:
+    """Per-move optima in both boxes on ``box_comparison_moves`` moves at each end of the
+    t_f range: mean optimum energy over the moves feasible in both, feasible counts."""
+    n = config.heldout.box_comparison_moves
+    dtype = _jdtype(config)
+    grad_ev = _evaluator(config, config.train.n_samples)
+    final_ev = _evaluator(config, params.N_SAMPLES)
+    rows = []
+    key = _keys(config.seed)["boxes"]
+    for t_f in sorted({config.moves.t_final_min_s, config.moves.t_final_max_s}):
+        moves = config.moves.sample(jax.random.fold_in(key, int(t_f * 1000)), n, dtype)
+        moves = Move(moves.start_deg, moves.end_deg, jnp.full((n,), t_f, dtype))
+        reports = {}
+        for box in BOXES:
+            best = optimize_moves(grad_ev, final_ev, moves, key, box=box, **_optimum_kwargs(config))
+            reports[box] = final_ev.report(best["B"], best["C"], moves)
+        both = np.asarray(reports["normalized"].feasible & reports["study"].feasible)
+        row: dict[str, Any] = {"t_final_s": t_f, "moves": n, "feasible_in_both": int(both.sum())}
+        for box, rep in reports.items():
+            energy = np.asarray(rep.energy_J)
+            row[f"{box}_feasible"] = int(np.asarray(rep.feasible).sum())
+            row[f"{box}_mean_energy_J"] = float(energy[both].mean()) if both.any() else None
+        rows.append(row)
+    return rows
+
+
+# ---- the study -------------------------------------------------------------------------------
+
+
+def load_policy(folder: str | os.PathLike[str]) -> tuple[Policy, Any, LearnConfig]:
+    """(policy, parameters, config) of a results folder written by :func:`run_learn`."""
+    import json
+
+    folder = Path(folder)
+    with open(folder / "config.json") as fh:
+        config = LearnConfig.from_dict(json.load(fh)["config"])
+    policy = policy_of(config)
+    net = load_state(folder / "params.npz", policy.init(jax.random.PRNGKey(0), _jdtype(config)))
+    return policy, net, config
+
+
+def heldout_moves(config: LearnConfig) -> Move:
+    """The held-out moves: the training distribution with a key of their own."""
+    return config.moves.sample(
+        _keys(config.seed)["heldout"], config.heldout.n_moves, _jdtype(config)
+    )
+
+
+def evaluate_heldout(
+    config: LearnConfig, net: Any, log: Callable[[str], None] | None = None
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Rows of heldout.json and the summary's statistics and timings (s)."""
+    policy = policy_of(config)
+    moves = heldout_moves(config)
+    m = config.heldout.n_moves
+    final_ev = _evaluator(config, params.N_SAMPLES)
+    grad_ev = _evaluator(config, config.train.n_samples)
+
+    infer = jax.jit(lambda net, moves: policy(net, moves))
+    infer_report = jax.jit(lambda net, moves: final_ev.report(*policy(net, moves), moves))
+    (B, C), infer_s = _timed(lambda: infer(net, moves), repeats=10)
+    report, infer_report_s = _timed(lambda: infer_report(net, moves), repeats=3)
+    if log:
+        log(f"held-out: policy on {m} moves in {infer_report_s:.3g} s; per-move optima ...")
+
+    t0 = time.perf_counter()
+    best = optimize_moves(
+        grad_ev,
+        final_ev,
+        moves,
+        _keys(config.seed)["optimum"],
+        box=config.policy.box,
+        **_optimum_kwargs(config),
+    )
+    best = jax.block_until_ready(best)
+    optimum_s = time.perf_counter() - t0
+    optimum = final_ev.report(best["B"], best["C"], moves)
+
+    e_pol, e_opt = np.asarray(report.energy_J, float), np.asarray(optimum.energy_J, float)
+    f_pol, f_opt = np.asarray(report.feasible), np.asarray(optimum.feasible)
+    gap = 100.0 * (e_pol - e_opt) / e_opt
+    start, end, t_f = (
+        np.asarray(a, float) for a in (moves.start_deg, moves.end_deg, moves.t_final_s)
+    )
+    rows = [
+        {
+            "start_deg": start[i].tolist(),
+            "end_deg": end[i].tolist(),
+            "t_final_s": float(t_f[i]),
+            "B": np.asarray(B[i], float).tolist(),
+            "C": np.asarray(C[i], float).tolist(),
+            "energy_J": float(e_pol[i]),
+            "optimum_energy_J": float(e_opt[i]),
+            "optimum_B": np.asarray(best["B"][i], float).tolist(),
+            "optimum_C": np.asarray(best["C"][i], float).tolist(),
+            "gap_percent": float(gap[i]),
+            "feasible": bool(f_pol[i]),
+            "optimum_feasible": bool(f_opt[i]),
+        }
+        for i in range(m)
+    ]
+    stats: dict[str, Any] = {
+        "moves": m,
+        "optimum_feasible": int(f_opt.sum()),
+        "policy_feasible": int(f_pol.sum()),
+        "policy_feasible_where_optimum_feasible": int((f_pol & f_opt).sum()),
+        "mean_gap_percent": _mean(gap[f_opt & f_pol]),
+        "median_gap_percent": _median(gap[f_opt & f_pol]),
+        "max_gap_percent": _max(gap[f_opt & f_pol]),
+        "mean_gap_percent_where_optimum_feasible": _mean(gap[f_opt]),
+        "mean_policy_energy_J": _mean(e_pol[f_opt & f_pol]),
+        "mean_optimum_energy_J": _mean(e_opt[f_opt & f_pol]),
+        "timings_s": {
+            "policy_inference_per_move": infer_s / m,
+            "policy_inference_and_report_per_move": infer_report_s / m,
+            "optimum_per_move_batched_incl_compile": optimum_s / m,
+            "optimum_batch_wall": optimum_s,
+        },
+    }
+    stats["reference"] = _reference_check(config, moves, best, final_ev, grad_ev, log)
+    return rows, stats
+
+
+def _reference_check(config, moves, best, final_ev, grad_ev, log) -> dict[str, Any]:
+    """The batched optimum against the project's multistart on the first reference_moves."""
+    k = config.heldout.reference_moves
+    if k == 0:
+        return {"moves": 0}
+    rows, walls = [], []
+    for i in range(k):
+        if log:
+            log(f"reference multistart on held-out move {i + 1}/{k} ...")
+        t0 = time.perf_counter()
+        B, C = reference_optimum(
+            grad_ev,
+            np.asarray(moves.start_deg[i]),
+            np.asarray(moves.end_deg[i]),
+            float(moves.t_final_s[i]),
+            box=config.policy.box,
+            seed=config.seed,
+            penalty_weight_J=config.train.penalty_weight_J,
+        )
+        walls.append(time.perf_counter() - t0)
+        one = Move(moves.start_deg[i], moves.end_deg[i], moves.t_final_s[i])
+        ref = final_ev.report(jnp.asarray(B), jnp.asarray(C), one)
+        mine = final_ev.report(best["B"][i], best["C"][i], one)
+        e_ref, e_mine = float(ref.energy_J), float(mine.energy_J)
+        rows.append(
+            {
+                "move": i,
+                "reference_energy_J": e_ref,
+                "reference_feasible": bool(ref.feasible),
+                "batched_energy_J": e_mine,
+                "batched_feasible": bool(mine.feasible),
+                "batched_gap_percent": 100.0 * (e_mine - e_ref) / e_ref,
+                "reference_wall_s": walls[-1],
+            }
+        )
+    gaps = np.array(
+        [
+            r["batched_gap_percent"]
+            for r in rows
+            if r["reference_feasible"] and r["batched_feasible"]
+        ]
+    )
+    return {
+        "moves": k,
+        "method": "baxter_jax.optim.multistart, studies.optimization.DEFAULT_OPTIONS, strict",
+        "mean_batched_gap_percent": _mean(gaps),
+        "max_batched_gap_percent": _max(gaps),
+        "reference_wall_s_per_move_incl_compile": float(np.mean(walls)),
+        "rows": rows,
+    }
+
+
+def _mean(x: np.ndarray) -> float | None:
+    return float(np.mean(x)) if x.size else None
+
+
+def _median(x: np.ndarray) -> float | None:
+    return float(np.median(x)) if x.size else None
+
+
+def _max(x: np.ndarray) -> float | None:
+    return float(np.max(x)) if x.size else None
+
+
+def _write_training_csv(path: Path, state: dict[str, Any]) -> None:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(("step", "mean_objective_J", "wall_s"))
+    for k in range(int(state["step"])):
+        writer.writerow((k + 1, repr(float(state["loss_J"][k])), repr(float(state["wall_s"][k]))))
+    write_text_atomic(path, buffer.getvalue())
+
+
+def _figures(folder: Path, state: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = int(state["step"])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(np.arange(1, n + 1), state["loss_J"][:n], lw=0.8)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("mean constrained objective of a batch (J)")
+    ax.set_yscale("log")
+    ax.set_title("policy training")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(folder / "training_curve.png", dpi=120)
+    plt.close(fig)
+
+    gaps = [r["gap_percent"] for r in rows if r["feasible"] and r["optimum_feasible"]]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(gaps, bins=max(5, min(40, len(gaps) // 3 or 1)))
+    ax.set_xlabel("policy energy gap to the per-move optimum (%)")
+    ax.set_ylabel("held-out moves (count)")
+    ax.set_title(f"{len(gaps)} held-out moves, both feasible")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(folder / "gap_histogram.png", dpi=120)
+    plt.close(fig)
+
+
+def run_learn(
+    config: LearnConfig,
+    folder: str | os.PathLike[str],
+    *,
+    resume: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Train (resumably), evaluate the held-out moves, write the results folder; the summary.
+
+    ``folder`` must be new and empty (see ``util.io.new_results_dir``) unless ``resume``, in
+    which case its config.json must hold the same config. Writes config.json, params.npz,
+    training.csv, heldout.json, training_curve.png, gap_histogram.png, summary.json.
+    """
+    import json
+
+    folder = Path(folder)
+    if resume:
+        with open(folder / "config.json") as fh:
+            stored = json.load(fh)["config"]
+        if json.loads(json.dumps(config.to_dict())) != stored:
+            raise ValueError(f"--resume {folder}: the config differs from the stored run's")
+    else:
+        write_json_atomic(folder / "config.json", {"config": config.to_dict(), **run_info()})
+    state = train(config, folder, log=log)
+    save_state(folder / "params.npz", state["net"])
+    _write_training_csv(folder / "training.csv", state)
+    rows, stats = evaluate_heldout(config, state["net"], log)
+    write_json_atomic(folder / "heldout.json", rows)
+    box_rows = compare_boxes(config) if config.heldout.box_comparison_moves else []
+    _figures(folder, state, rows)
+    summary = {
+        "config": config.to_dict(),
+        "move_distribution": (
+            f"start, end ~ U(joint ranges shrunk by {config.moves.range_shrink:g}), "
+            f"t_f ~ U[{config.moves.t_final_min_s:g}, {config.moves.t_final_max_s:g}] s"
+        ),
+        "box": config.policy.box,
+        "optimum_method": (
+            "batched multistart projected Adam (studies.learn.optimize_moves): "
+            f"{config.heldout.starts} starts per move, {config.heldout.relaxed_iterations} "
+            f"relaxed + {config.heldout.strict_iterations} strict iterations"
+        ),
+        "training": {
+            "steps": int(state["step"]),
+            "final_mean_objective_J": float(state["loss_J"][int(state["step"]) - 1]),
+            "first_mean_objective_J": float(state["loss_J"][0]),
+            "wall_s": float(state["wall_s"][int(state["step"]) - 1]),
+            "moves_seen": int(state["step"]) * config.train.batch_size,
+        },
+        "heldout": stats,
+        "box_comparison": box_rows,
+        "run_info": run_info(),
+    }
+    write_json_atomic(folder / "summary.json", summary)
+    return summary
