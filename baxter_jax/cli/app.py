@@ -18,6 +18,7 @@ COMMANDS: tuple[str, ...] = (
     "calibrate",
     "model",
     "bench",
+    "learn",
 )
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import itertools
 import math
 import os
 import time
@@ -380,7 +381,7 @@ class Policy:
         widths = (self.N_FEATURES, *self.config.hidden)
         keys = jax.random.split(key, len(widths))
         layers = []
-        for k, (n_in, n_out) in zip(keys, zip(widths[:-1], widths[1:])):
+        for k, (n_in, n_out) in zip(keys, itertools.pairwise(widths)):
             w = jax.random.normal(k, (n_in, n_out), dtype) / math.sqrt(n_in)
             layers.append({"w": w, "b": jnp.zeros(n_out, dtype)})
         layers.append({"w": jnp.zeros((widths[-1], 2 * N), dtype), "b": jnp.zeros(2 * N, dtype)})
