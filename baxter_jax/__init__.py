@@ -11,6 +11,7 @@ Public API (everything else may change without notice):
     calibrate_spring_stiffness           the spring calibration (studies/calibrate.py)
     make_problem, Formulation            the optimization problem (problem.py)
     optimize                             one optimization run (studies/optimization.py)
+    learn                                the amortized trajectory policy (studies/learn.py)
     validate_coefficients, bounds_violations, cpu_compiler_options
 """
 
@@ -33,6 +34,7 @@ from baxter_jax.physics.dynamics import dh_frames, torque_fn
 from baxter_jax.physics.model import ASSET_PATH, mj_model, mjcf_xml
 from baxter_jax.physics.trajectory import arrival_error_deg, joint_states
 from baxter_jax.problem import Formulation, make_problem
+from baxter_jax.studies import learn
 from baxter_jax.studies.calibrate import calibrate_spring_stiffness
 from baxter_jax.studies.optimization import optimize
 
@@ -56,6 +58,7 @@ __all__ = [
     "dh_frames",
     "energy_report",
     "joint_states",
+    "learn",
     "make_problem",
     "mj_model",
     "mjcf_xml",

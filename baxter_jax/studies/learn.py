@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import itertools
 import math
@@ -68,17 +69,24 @@ __all__ = [
     "PolicyConfig",
     "TrainConfig",
     "box_coefficients",
+    "box_units",
     "compare_boxes",
+    "evaluate_heldout",
+    "evaluator_for",
+    "heldout_moves",
     "load_config",
     "load_policy",
     "optimize_moves",
+    "optimizer_of",
+    "policy_of",
     "reference_optimum",
     "run_learn",
     "train",
+    "training_loss",
 ]
 
 T_REFERENCE_S = params.T_FINAL_S  # the duration the study's box was made for
-BOXES = ("normalized", "study")
+BOXES = ("normalized", "study", "hull")
 ACTIVATIONS: dict[str, Callable[[Array], Array]] = {
     "silu": jax.nn.silu,
     "tanh": jnp.tanh,
@@ -239,8 +247,8 @@ class HeldoutConfig(_Section):
     relaxed_iterations / strict_iterations: projected-Adam iterations on the energy alone, then
     on the constrained objective; learning_rate: Adam step in units of the box width;
     reference_moves: the first k held-out moves also solved by the project's multistart;
-    box_comparison_moves: moves at each of t_f = t_final_min_s and t_final_max_s solved in both
-    boxes (0 skips it).
+    box_comparison_moves: moves at each of t_f = t_final_min_s and t_final_max_s solved in every
+    box of ``BOXES`` (0 skips it).
     """
 
     SECTION: ClassVar[str] = "heldout"
@@ -343,22 +351,31 @@ def box_coefficients(u_B: Array, u_C: Array, t_final_s: Array, box: str) -> tupl
     """(B, C) (..., 7) in the study's convention (t in s) of unit box coordinates u in [0, 1].
 
     ``box="study"``: B and C in the study's box; ``"normalized"``: (B~, C) in it and
-    B = B~ (12 s / t_f)^C. t_final_s: (...) in s.
+    B = B~ (12 s / t_f)^C; ``"hull"``: C in the study's box and B geometrically between the
+    smaller and the larger of the two boxes' bounds at this t_f (it holds both).
+    t_final_s: (...) in s.
     """
     b_lo, b_hi, c_lo, c_hi = _study_box(u_B.dtype)
     C = c_lo + (c_hi - c_lo) * u_C
+    ratio = (T_REFERENCE_S / jnp.asarray(t_final_s, u_B.dtype)[..., None]) ** C
+    if box == "hull":
+        lo, hi = b_lo * jnp.minimum(ratio, 1.0), b_hi * jnp.maximum(ratio, 1.0)
+        return lo * (hi / lo) ** u_B, C
     B = b_lo + (b_hi - b_lo) * u_B
-    if box == "normalized":
-        B = B * (T_REFERENCE_S / jnp.asarray(t_final_s, u_B.dtype)[..., None]) ** C
-    return B, C
+    return (B * ratio if box == "normalized" else B), C
 
 
 def box_units(B: Array, C: Array, t_final_s: Array, box: str) -> tuple[Array, Array]:
     """The inverse of :func:`box_coefficients`: unit coordinates (u_B, u_C) of (B, C)."""
     b_lo, b_hi, c_lo, c_hi = _study_box(jnp.result_type(B))
+    u_C = (C - c_lo) / (c_hi - c_lo)
+    ratio = (T_REFERENCE_S / jnp.asarray(t_final_s)[..., None]) ** C
+    if box == "hull":
+        lo, hi = b_lo * jnp.minimum(ratio, 1.0), b_hi * jnp.maximum(ratio, 1.0)
+        return jnp.log(B / lo) / jnp.log(hi / lo), u_C
     if box == "normalized":
-        B = B * (jnp.asarray(t_final_s)[..., None] / T_REFERENCE_S) ** C
-    return (B - b_lo) / (b_hi - b_lo), (C - c_lo) / (c_hi - c_lo)
+        B = B / ratio
+    return (B - b_lo) / (b_hi - b_lo), u_C
 
 
 @dataclasses.dataclass(frozen=True)
@@ -419,11 +436,19 @@ class Policy:
 
 
 def policy_of(config: LearnConfig) -> Policy:
+    """The policy (model) of a config; its parameters come from :func:`train` or :func:`load_policy`."""
     return Policy(config.policy, config.moves)
 
 
-def _evaluator(config: LearnConfig, n_samples: int) -> Evaluator:
-    return Evaluator(Task(n_samples=n_samples), backend=config.backend, dtype=config.dtype)
+@functools.cache
+def _evaluator(backend: str, dtype: str, n_samples: int) -> Evaluator:
+    """One evaluator per numerics setting: the jitted functions below are cached on it."""
+    return Evaluator(Task(n_samples=n_samples), backend=backend, dtype=dtype)
+
+
+def evaluator_for(config: LearnConfig, n_samples: int) -> Evaluator:
+    """The (cached) evaluator of a config's backend and dtype with ``n_samples`` samples."""
+    return _evaluator(config.backend, config.dtype, n_samples)
 
 
 def _jdtype(config: LearnConfig) -> Any:
@@ -478,12 +503,34 @@ def _initial_state(config: LearnConfig) -> dict[str, Any]:
 
 
 def _save_checkpoint(folder: Path, state: dict[str, Any]) -> None:
-    (folder / CHECKPOINT).mkdir(exist_ok=True)
+    (folder / CHECKPOINT).mkdir(parents=True, exist_ok=True)
     save_state(folder / CHECKPOINT / "train_state.npz", state)
     write_json_atomic(
         folder / CHECKPOINT / "progress.json",
         {"step": int(state["step"]), "loss_J": float(state["loss_J"][int(state["step"]) - 1])},
     )
+
+
+@functools.cache
+def _train_step(config: LearnConfig) -> Callable[[Any, Any, Array], tuple[Any, Any, Array]]:
+    """The jitted step (net, opt, k) -> (net, opt, loss of step k's batch); one per config."""
+    loss = training_loss(
+        policy_of(config),
+        evaluator_for(config, config.train.n_samples),
+        config.train.penalty_weight_J,
+    )
+    tx = optimizer_of(config.train)
+    key = _keys(config.seed)["train"]
+    batch, dtype = config.train.batch_size, _jdtype(config)
+
+    @jax.jit
+    def step_fn(net: Any, opt: Any, k: Array) -> tuple[Any, Any, Array]:
+        moves = config.moves.sample(jax.random.fold_in(key, k), batch, dtype)
+        value, grads = jax.value_and_grad(loss)(net, moves)
+        updates, opt = tx.update(grads, opt, net)
+        return optax.apply_updates(net, updates), opt, value
+
+    return step_fn
 
 
 def train(
@@ -507,20 +554,7 @@ def train(
     if ckpt is not None and ckpt.exists():
         state = load_state(ckpt, state)
         state["loss_J"], state["wall_s"] = np.array(state["loss_J"]), np.array(state["wall_s"])
-    policy = policy_of(config)
-    evaluator = _evaluator(config, config.train.n_samples)
-    loss = training_loss(policy, evaluator, config.train.penalty_weight_J)
-    tx = optimizer_of(config.train)
-    key = _keys(config.seed)["train"]
-    batch, dtype = config.train.batch_size, _jdtype(config)
-
-    @jax.jit
-    def step_fn(net, opt, k):
-        moves = config.moves.sample(jax.random.fold_in(key, k), batch, dtype)
-        value, grads = jax.value_and_grad(loss)(net, moves)
-        updates, opt = tx.update(grads, opt, net)
-        return optax.apply_updates(net, updates), opt, value
-
+    step_fn = _train_step(config)
     total = config.train.steps if max_steps is None else min(max_steps, config.train.steps)
     start = int(state["step"])
     wall0 = float(state["wall_s"][start - 1]) if start else 0.0
@@ -573,11 +607,33 @@ def optimize_moves(
     chosen by its constrained objective under ``final_evaluator`` (1201 samples). Returns B, C
     (M, 7) and objective_J (M,).
     """
-    dtype = jnp.result_type(moves.start_deg)
-    n_moves = moves.t_final_s.shape[0]
-    lanes = Move(moves.start_deg[:, None, :], moves.end_deg[:, None, :], moves.t_final_s[:, None])
+    solve = _solver(
+        evaluator,
+        final_evaluator,
+        box,
+        starts,
+        relaxed_iterations,
+        strict_iterations,
+        learning_rate,
+        penalty_weight_J,
+    )
+    return solve(key, moves)
 
-    def stage(u: Array, n: int, relaxed: bool) -> Array:
+
+@functools.cache
+def _solver(
+    evaluator: Evaluator,
+    final_evaluator: Evaluator,
+    box: str,
+    starts: int,
+    relaxed_iterations: int,
+    strict_iterations: int,
+    learning_rate: float,
+    penalty_weight_J: float,
+) -> Callable[[Array, Move], dict[str, Array]]:
+    """The jitted batched multistart of :func:`optimize_moves` (compiled once per batch shape)."""
+
+    def stage(u: Array, lanes: Move, n: int, relaxed: bool) -> Array:
         if n == 0:
             return u
         tx = optax.adam(optax.cosine_decay_schedule(learning_rate, n, alpha=0.01))
@@ -595,10 +651,15 @@ def optimize_moves(
         return jax.lax.scan(body, (u, tx.init(u)), None, length=n)[0][0]
 
     @jax.jit
-    def solve(key: Array) -> dict[str, Array]:
+    def solve(key: Array, moves: Move) -> dict[str, Array]:
+        dtype = jnp.result_type(moves.start_deg)
+        n_moves = moves.t_final_s.shape[0]
+        lanes = Move(
+            moves.start_deg[:, None, :], moves.end_deg[:, None, :], moves.t_final_s[:, None]
+        )
         u = jax.random.uniform(key, (n_moves, starts, 2 * N), dtype)
-        u = stage(u, relaxed_iterations, relaxed=True)
-        u = stage(u, strict_iterations, relaxed=False)
+        u = stage(u, lanes, relaxed_iterations, relaxed=True)
+        u = stage(u, lanes, strict_iterations, relaxed=False)
         values = _lane_objectives(final_evaluator, u, lanes, box, penalty_weight_J)
         values = jnp.where(jnp.isfinite(values), values, jnp.inf)
         best = jnp.argmin(values, axis=1)
@@ -606,7 +667,7 @@ def optimize_moves(
         B, C = box_coefficients(u_best[:, :N], u_best[:, N:], moves.t_final_s, box)
         return {"B": B, "C": C, "objective_J": jnp.min(values, axis=1)}
 
-    return solve(key)
+    return solve
 
 
 def reference_optimum(
@@ -675,12 +736,13 @@ def _optimum_kwargs(config: LearnConfig) -> dict[str, Any]:
 
 
 def compare_boxes(config: LearnConfig) -> list[dict[str, Any]]:
-    """Per-move optima in both boxes on ``box_comparison_moves`` moves at each end of the
-    t_f range: mean optimum energy over the moves feasible in both, feasible counts."""
+    """Per-move optima in every box of ``BOXES`` on ``box_comparison_moves`` moves at each end
+    of the t_f range: feasible counts and the mean optimum energy over the moves feasible in
+    all boxes (J)."""
     n = config.heldout.box_comparison_moves
     dtype = _jdtype(config)
-    grad_ev = _evaluator(config, config.train.n_samples)
-    final_ev = _evaluator(config, params.N_SAMPLES)
+    grad_ev = evaluator_for(config, config.train.n_samples)
+    final_ev = evaluator_for(config, params.N_SAMPLES)
     rows = []
     key = _keys(config.seed)["boxes"]
     for t_f in sorted({config.moves.t_final_min_s, config.moves.t_final_max_s}):
@@ -690,12 +752,16 @@ def compare_boxes(config: LearnConfig) -> list[dict[str, Any]]:
         for box in BOXES:
             best = optimize_moves(grad_ev, final_ev, moves, key, box=box, **_optimum_kwargs(config))
             reports[box] = final_ev.report(best["B"], best["C"], moves)
-        both = np.asarray(reports["normalized"].feasible & reports["study"].feasible)
-        row: dict[str, Any] = {"t_final_s": t_f, "moves": n, "feasible_in_both": int(both.sum())}
+        every = np.logical_and.reduce([np.asarray(r.feasible) for r in reports.values()])
+        row: dict[str, Any] = {
+            "t_final_s": t_f,
+            "moves": n,
+            "feasible_in_every_box": int(every.sum()),
+        }
         for box, rep in reports.items():
             energy = np.asarray(rep.energy_J)
             row[f"{box}_feasible"] = int(np.asarray(rep.feasible).sum())
-            row[f"{box}_mean_energy_J"] = float(energy[both].mean()) if both.any() else None
+            row[f"{box}_mean_energy_J"] = float(energy[every].mean()) if every.any() else None
         rows.append(row)
     return rows
 
@@ -729,8 +795,8 @@ def evaluate_heldout(
     policy = policy_of(config)
     moves = heldout_moves(config)
     m = config.heldout.n_moves
-    final_ev = _evaluator(config, params.N_SAMPLES)
-    grad_ev = _evaluator(config, config.train.n_samples)
+    final_ev = evaluator_for(config, params.N_SAMPLES)
+    grad_ev = evaluator_for(config, config.train.n_samples)
 
     infer = jax.jit(lambda net, moves: policy(net, moves))
     infer_report = jax.jit(lambda net, moves: final_ev.report(*policy(net, moves), moves))
@@ -808,7 +874,7 @@ def _reference_check(config, moves, best, final_ev, grad_ev, log) -> dict[str, A
             log(f"reference multistart on held-out move {i + 1}/{k} ...")
         t0 = time.perf_counter()
         B, C = reference_optimum(
-            grad_ev,
+            final_ev,
             np.asarray(moves.start_deg[i]),
             np.asarray(moves.end_deg[i]),
             float(moves.t_final_s[i]),

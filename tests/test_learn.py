@@ -1,0 +1,226 @@
+"""The amortized trajectory policy (baxter_jax.studies.learn) on tiny configs."""
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from baxter_jax import Move, learn, params
+from baxter_jax.cli.app import main
+
+ROOT = Path(__file__).resolve().parents[1]
+HELDOUT_FIELDS = {
+    "start_deg",
+    "end_deg",
+    "t_final_s",
+    "B",
+    "C",
+    "energy_J",
+    "optimum_energy_J",
+    "gap_percent",
+    "feasible",
+}
+
+
+def tiny(**train) -> learn.LearnConfig:
+    """A config that trains and evaluates in seconds (21 samples for the gradients)."""
+    return learn.LearnConfig(
+        policy=learn.PolicyConfig(hidden=(8,)),
+        train=learn.TrainConfig(
+            **{
+                "steps": 12,
+                "batch_size": 8,
+                "learning_rate": 1e-2,
+                "warmup_steps": 2,
+                "n_samples": 21,
+                "checkpoint_every": 4,
+                **train,
+            }
+        ),
+        heldout=learn.HeldoutConfig(
+            n_moves=3,
+            starts=2,
+            relaxed_iterations=3,
+            strict_iterations=4,
+            reference_moves=0,
+            box_comparison_moves=0,
+        ),
+    )
+
+
+@pytest.mark.parametrize("box", learn.BOXES)
+def test_policy_outputs_stay_strictly_inside_the_box(box):
+    config = dataclasses.replace(tiny(), policy=learn.PolicyConfig(hidden=(8, 8), box=box))
+    policy = learn.policy_of(config)
+    net = policy.init(jax.random.PRNGKey(1), jnp.float32)
+    # huge weights drive the sigmoids into saturation in both directions
+    net = jax.tree.map(lambda x: 1e3 * jax.random.normal(jax.random.PRNGKey(2), x.shape), net)
+    moves = config.moves.sample(jax.random.PRNGKey(3), 512, jnp.float32)
+    moves = Move(
+        moves.start_deg,
+        moves.end_deg,
+        moves.t_final_s.at[:2].set(jnp.array([6.0, 14.0], jnp.float32)),
+    )
+    u_B, u_C = policy.units(net, moves)
+    for u in (u_B, u_C):
+        assert bool(jnp.all((u > 0) & (u < 1)))
+        assert float(jnp.min(jnp.minimum(u, 1 - u))) >= 0.9 * learn.INSIDE_MARGIN
+    assert float(jnp.max(jnp.maximum(u_B, u_C))) > 0.999  # saturated: the margin was tested
+    B, C = policy(net, moves)
+    b_lo, b_hi, c_lo, c_hi = params.box_bounds("paper")
+    assert np.all((np.asarray(C) > c_lo) & (np.asarray(C) < c_hi))
+    ratio = (12.0 / moves.t_final_s[:, None]) ** C
+    lo, hi = {
+        "normalized": (b_lo * ratio, b_hi * ratio),
+        "study": (b_lo, b_hi),
+        "hull": (b_lo * jnp.minimum(ratio, 1), b_hi * jnp.maximum(ratio, 1)),
+    }[box]
+    margin = 1e-6 * np.asarray(hi)  # float32 rounding of the bounds computed here
+    assert np.all((np.asarray(B) > lo + margin) & (np.asarray(B) < hi - margin))
+    back = learn.box_units(B, C, moves.t_final_s, box)
+    np.testing.assert_allclose(back[1], u_C, atol=1e-5)
+    np.testing.assert_allclose(back[0], u_B, atol=1e-3)
+
+
+def test_training_reduces_the_objective():
+    config = tiny(steps=40, checkpoint_every=40, learning_rate=3e-2)
+    policy = learn.policy_of(config)
+    ev = learn.evaluator_for(config, config.train.n_samples)
+    loss = jax.jit(learn.training_loss(policy, ev, config.train.penalty_weight_J))
+    moves = learn.heldout_moves(
+        dataclasses.replace(config, heldout=learn.HeldoutConfig(n_moves=64))
+    )
+    before = float(loss(policy.init(jax.random.PRNGKey(0)), moves))
+    state = learn.train(config)
+    after = float(loss(state["net"], moves))
+    assert np.all(np.isfinite(state["loss_J"]))
+    assert after < 0.9 * before, (before, after)
+
+
+def test_loss_gradient_matches_central_differences_float64():
+    config = dataclasses.replace(
+        tiny(n_samples=11), dtype="float64", policy=learn.PolicyConfig(hidden=(3,))
+    )
+    policy = learn.policy_of(config)
+    ev = learn.evaluator_for(config, config.train.n_samples)
+    loss = jax.jit(learn.training_loss(policy, ev, config.train.penalty_weight_J))
+    net = policy.init(jax.random.PRNGKey(4), jnp.float64)
+    keys = iter(jax.random.split(jax.random.PRNGKey(5), 8))
+    net = jax.tree.map(lambda x: x + 0.3 * jax.random.normal(next(keys), x.shape, x.dtype), net)
+    moves = config.moves.sample(jax.random.PRNGKey(6), 4, jnp.float64)
+    flat, unravel = jax.flatten_util.ravel_pytree(net)
+    grad = np.asarray(jax.flatten_util.ravel_pytree(jax.grad(loss)(net, moves))[0])
+    f = jax.jit(lambda v: loss(unravel(v), moves))
+    h = 1e-6
+    eye = np.eye(flat.size)
+    fd = np.array([(f(flat + h * e) - f(flat - h * e)) / (2 * h) for e in eye])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.max(np.abs(fd)))
+    assert np.max(np.abs(grad)) > 0
+
+
+def test_resume_equals_an_uninterrupted_run(tmp_path):
+    config = tiny(steps=8, checkpoint_every=4)
+    whole = learn.train(config, tmp_path / "whole")
+    (tmp_path / "part").mkdir()
+    part = learn.train(config, tmp_path / "part", max_steps=4)
+    assert int(part["step"]) == 4 and np.isnan(part["loss_J"][4:]).all()
+    resumed = learn.train(config, tmp_path / "part")
+    assert int(resumed["step"]) == 8
+    for a, b in zip(jax.tree.leaves(whole["net"]), jax.tree.leaves(resumed["net"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(whole["opt"]), jax.tree.leaves(resumed["opt"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(whole["loss_J"], resumed["loss_J"])
+
+
+def write_tiny_toml(path: Path) -> Path:
+    text = (ROOT / "experiments" / "learn.toml").read_text()
+    text = text[: text.index("[quick]")] + (
+        '[quick]\nname = "tiny"\n[quick.policy]\nhidden = [8]\n'
+        "[quick.train]\nsteps = 6\nbatch_size = 4\nwarmup_steps = 1\nn_samples = 21\n"
+        "checkpoint_every = 3\n"
+        "[quick.heldout]\nn_moves = 3\nstarts = 2\nrelaxed_iterations = 2\n"
+        "strict_iterations = 3\nreference_moves = 0\nbox_comparison_moves = 0\n"
+    )
+    path.write_text(text)
+    return path
+
+
+def test_cli_quick_end_to_end(tmp_path, capsys):
+    config = write_tiny_toml(tmp_path / "learn.toml")
+    out = tmp_path / "run"
+    assert main(["learn", str(config), "--quick", "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for name in (
+        "config.json",
+        "params.npz",
+        "training.csv",
+        "heldout.json",
+        "summary.json",
+        "training_curve.png",
+        "gap_histogram.png",
+        "checkpoint/train_state.npz",
+    ):
+        assert (out / name).is_file(), name
+    rows = json.loads((out / "heldout.json").read_text())
+    assert isinstance(rows, list) and len(rows) == 3
+    for row in rows:
+        assert HELDOUT_FIELDS <= set(row)
+        assert len(row["B"]) == len(row["C"]) == 7 and isinstance(row["feasible"], bool)
+        expected = 100 * (row["energy_J"] - row["optimum_energy_J"]) / row["optimum_energy_J"]
+        assert row["gap_percent"] == pytest.approx(expected)
+    # B and C are the study's convention: re-evaluating them at 1201 samples gives energy_J
+    ev = learn.evaluator_for(learn.load_config(config, quick=True), params.N_SAMPLES)
+    move = Move(
+        *(jnp.asarray(rows[0][k], jnp.float32) for k in ("start_deg", "end_deg", "t_final_s"))
+    )
+    energy = ev.energy(jnp.asarray(rows[0]["B"]), jnp.asarray(rows[0]["C"]), move)
+    assert float(energy) == pytest.approx(rows[0]["energy_J"], rel=1e-5)
+    assert summary["config"]["name"] == "tiny" and summary["training"]["steps"] == 6
+    assert summary["heldout"]["timings_s"]["policy_inference_per_move"] > 0
+    assert "versions" in summary["run_info"]
+    policy, net, _ = learn.load_policy(out)
+    B, _ = policy(net, move)
+    np.testing.assert_allclose(np.asarray(B), rows[0]["B"], rtol=1e-6)
+    assert main(["learn", str(config), "--quick", "--out", str(out)]) == 2  # not overwritten
+    assert "already holds files" in capsys.readouterr().err
+
+
+def test_config_validation_names_the_key(tmp_path):
+    with pytest.raises(ValueError, match=r"train\.batch_size"):
+        learn.TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match=r"policy\.box"):
+        learn.PolicyConfig(box="stretched")
+    with pytest.raises(ValueError, match=r"moves\.t_final_max_s"):
+        learn.MoveDistribution(t_final_min_s=10.0, t_final_max_s=8.0)
+    with pytest.raises(ValueError, match=r"train\.warmup_steps"):
+        learn.TrainConfig(steps=10, warmup_steps=10)
+    with pytest.raises(ValueError, match=r"heldout\.lr.*unknown key"):
+        learn.LearnConfig.from_dict({"heldout": {"lr": 0.1}})
+    with pytest.raises(ValueError, match=r"config: epochs: unknown key"):
+        learn.LearnConfig.from_dict({"epochs": 3})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nlearning_rate = -1.0\n")
+    with pytest.raises(ValueError, match=r"train\.learning_rate"):
+        learn.load_config(bad)
+    with pytest.raises(ValueError, match=r"quick"):
+        learn.load_config(bad, quick=True)
+    full = learn.load_config(ROOT / "experiments" / "learn.toml")
+    assert full == learn.LearnConfig()  # the TOML spells out the defaults
+    assert full.heldout.n_moves >= 100
+
+
+def test_docs_example_runs(monkeypatch):
+    text = (ROOT / "docs" / "learning.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.DOTALL)
+    assert blocks, "docs/learning.md has no python example"
+    small = tiny(steps=4, checkpoint_every=4)
+    monkeypatch.setattr(learn, "load_config", lambda *args, **kwargs: small)
+    monkeypatch.chdir(ROOT)
+    for block in blocks:
+        exec(compile(block, "docs/learning.md", "exec"), {})  # noqa: S102 (the docs' own code)
