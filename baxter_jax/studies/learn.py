@@ -4,17 +4,25 @@ The policy is trained with optax on the differentiable constrained objective
 (:meth:`~baxter_jax.energy.Evaluator.objective`: energy plus the strict penalty) over random
 moves, and judged on held-out moves against a per-move optimum (docs/learning.md).
 
-**The box for other durations.** The study's box (Eqs. 11-15) was made for t_f = 12 s. The
-policy uses it in *normalized time* (``box = "normalized"``, the default): it outputs
-(B~, C) inside the study's box and B = B~ (12 s / t_f)^C, so that B t_f^C = B~ (12 s)^C. The
-trajectory at t_f is then the 12-s trajectory of (B~, C) played at the speed 12 / t_f:
-theta(t) = A tanh(B~ (12 t / t_f)^C) + D. Every duration gets the same family of shapes, the
-same fraction of the move left at t_f (the arrival constraint reads the same at every t_f) and
-the same position of the box's slow corner on the arrival boundary. With the study's box as it
-is (``box = "study"``), a short move cannot arrive from the lower part of the box (at 6 s,
-B t_f^C is 8-16 times smaller than at 12 s) and a long move cannot use its extra time
-(at 14 s the slowest S-curve of the box has arrived long before t_f). At t_f = 12 s both
-boxes are the same. :func:`compare_boxes` measures both on the same moves (summary.json).
+**The box for other durations.** The study's box (Eqs. 11-15) was made for t_f = 12 s. Three
+boxes are offered (``policy.box``), C always in the study's range:
+
+- ``"study"``: the study's box as it is. A short move loses its slow shapes (at 6 s,
+  B t_f^C is 8-16 times smaller than at 12 s and the lower part of the box does not arrive), a
+  long one its slow shapes in time (at 14 s the slowest curve has arrived long before t_f).
+- ``"normalized"``: normalized time, (B~, C) in the study's box and B = B~ (12 s / t_f)^C, so
+  that B t_f^C = B~ (12 s)^C: the 12-s trajectory played at the speed 12 / t_f (the same shapes
+  and the same arrival margin at every t_f). It loses the study box's fast shapes at long t_f.
+- ``"hull"`` (the default): B between the smaller and the larger of the two boxes' bounds at
+  this t_f, B_lo min(1, r) <= B <= B_hi max(1, r) with r = (12 s / t_f)^C, spaced
+  geometrically (the range spans up to a factor 50). It holds both boxes at every t_f and is
+  the study's box at 12 s.
+
+Measured (docs/learning.md; per-move optima of 12 moves at each end of [6, 14] s, 2-core CPU):
+at 6 s the hull's optima average 25.22 J, the normalized box's 26.14 J, the study's 26.99 J
+(one move infeasible in the study's box); at 14 s 28.40 J, 28.90 J, 28.38 J. The hull is the
+best or within 0.1 % of it at both ends, so the policy uses it. :func:`compare_boxes` repeats
+the measurement in every run (summary.json).
 
 **Strictly inside.** Each output is ``lo + (hi - lo) (m + (1 - 2 m) sigmoid(z))`` with
 ``m = INSIDE_MARGIN``: never on a bound (also in float32), and the gradient never vanishes.
@@ -194,7 +202,7 @@ class PolicyConfig(_Section):
     SECTION: ClassVar[str] = "policy"
     hidden: tuple[int, ...] = (128, 128, 128)
     activation: str = "silu"
-    box: str = "normalized"
+    box: str = "hull"
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, str) or not isinstance(self.hidden, (list, tuple)):
@@ -591,7 +599,7 @@ def optimize_moves(
     moves: Move,
     key: Array,
     *,
-    box: str = "normalized",
+    box: str = "hull",
     starts: int = 32,
     relaxed_iterations: int = 200,
     strict_iterations: int = 300,
@@ -676,7 +684,7 @@ def reference_optimum(
     end_deg: np.ndarray,
     t_final_s: float,
     *,
-    box: str = "normalized",
+    box: str = "hull",
     seed: int = 0,
     penalty_weight_J: float = params.PENALTY_WEIGHT_J,
 ) -> tuple[np.ndarray, np.ndarray]:

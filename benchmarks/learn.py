@@ -1,0 +1,122 @@
+"""Throughput of the amortized policy: inference plus the energy report of its trajectories.
+
+    python benchmarks/learn.py [--config experiments/learn.toml] [--policy RESULTS_DIR]
+                               [--batches 10000,100000,1000000] [--chunk N] [--repeats 3] [--out DIR]
+
+For each batch size N: N random moves from the config's distribution (drawn on the device),
+the policy's (B, C) and `Evaluator.report` at 1201 samples (energy and strict feasibility),
+as `lax.map` over chunks of `--chunk` moves (default: the evaluator's chunk size for the
+device) inside one `jit`. Timed after a warm-up call (compile time reported apart), best of
+`--repeats`. Parameters: a trained run's `params.npz` (`--policy`) or, without it, a fresh
+initialization of the config's network (the rate does not depend on the values). One JSON
+record (rows, device, versions, command) goes to `--out` (default benchmarks/results/).
+"""
+
+import argparse
+import datetime
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from baxter_jax import Move, learn, params
+from baxter_jax.util.info import run_info
+from baxter_jax.util.io import write_json_atomic
+
+
+def policy_rate(policy, net, config, n: int, chunk: int, repeats: int) -> dict:
+    """Moves/s of policy + report for n moves in chunks of `chunk` (n rounded up to chunks)."""
+    ev = learn.evaluator_for(config, params.N_SAMPLES)
+    dtype = jnp.float64 if config.dtype == "float64" else jnp.float32
+    chunk = min(chunk, n)
+    n_chunks = math.ceil(n / chunk)
+
+    @jax.jit
+    def run(key):
+        moves = config.moves.sample(key, n_chunks * chunk, dtype)
+        stacked = jax.tree.map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]), moves)
+
+        def one(m: Move):
+            B, C = policy(net, m)
+            report = ev.report(B, C, m)
+            return report.energy_J, report.feasible
+
+        energy, feasible = jax.lax.map(one, stacked)
+        return energy.reshape(-1), feasible.reshape(-1)
+
+    key = jax.random.PRNGKey(0)
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(key))
+    first = time.perf_counter() - t0
+    walls = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        energy, feasible = jax.block_until_ready(run(jax.random.fold_in(key, i + 1)))
+        walls.append(time.perf_counter() - t0)
+    wall = min(walls)
+    moves = n_chunks * chunk
+    return {
+        "moves": moves,
+        "chunk": chunk,
+        "wall_s": wall,
+        "moves_per_s": moves / wall,
+        "first_call_s_incl_compile": first,
+        "mean_energy_J": float(np.mean(np.asarray(energy, float))),
+        "feasible_fraction": float(np.mean(np.asarray(feasible))),
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="experiments/learn.toml")
+    parser.add_argument("--quick", action="store_true", help="the config's [quick] network")
+    parser.add_argument("--policy", metavar="DIR", help="a `baxter-jax learn` results folder")
+    parser.add_argument("--batches", default="10000,100000,1000000")
+    parser.add_argument("--chunk", type=int, help="moves per chunk (default: the evaluator's)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--x64", action="store_true")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args(argv)
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    if args.policy:
+        policy, net, config = learn.load_policy(args.policy)
+    else:
+        config = learn.load_config(args.config, quick=args.quick)
+        policy = learn.policy_of(config)
+        net = policy.init(jax.random.PRNGKey(config.seed), jnp.dtype(config.dtype))
+    chunk = args.chunk or learn.evaluator_for(config, params.N_SAMPLES).chunk_size
+    rows = []
+    for n in (int(float(b)) for b in args.batches.split(",")):
+        row = policy_rate(policy, net, config, n, chunk, args.repeats)
+        print(
+            f"{row['moves']:>9} moves (chunk {row['chunk']}): {row['moves_per_s']:.3e} moves/s, "
+            f"{row['wall_s']:.3f} s, feasible {row['feasible_fraction']:.3f}",
+            file=sys.stderr,
+        )
+        rows.append(row)
+    info = run_info()
+    kind = str(info["device"]["device_kind"]).lower().replace(" ", "-")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S")
+    path = Path(args.out) / f"learn-{kind}-{stamp}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(
+        path,
+        {
+            "benchmark": "policy inference + energy report (1201 samples)",
+            "policy": args.policy or "fresh initialization",
+            "config": config.to_dict(),
+            "rows": rows,
+            **info,
+        },
+    )
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
