@@ -33,12 +33,12 @@ def tiny(**train) -> learn.LearnConfig:
         policy=learn.PolicyConfig(hidden=(8,)),
         train=learn.TrainConfig(
             **{
-                "steps": 12,
+                "steps": 16,
                 "batch_size": 8,
-                "learning_rate": 1e-2,
+                "learning_rate": 3e-2,
                 "warmup_steps": 2,
                 "n_samples": 21,
-                "checkpoint_every": 4,
+                "checkpoint_every": 8,
                 **train,
             }
         ),
@@ -88,7 +88,7 @@ def test_policy_outputs_stay_strictly_inside_the_box(box):
 
 
 def test_training_reduces_the_objective():
-    config = tiny(steps=40, checkpoint_every=40, learning_rate=3e-2)
+    config = tiny()
     policy = learn.policy_of(config)
     ev = learn.evaluator_for(config, config.train.n_samples)
     loss = jax.jit(learn.training_loss(policy, ev, config.train.penalty_weight_J))
@@ -124,13 +124,13 @@ def test_loss_gradient_matches_central_differences_float64():
 
 
 def test_resume_equals_an_uninterrupted_run(tmp_path):
-    config = tiny(steps=8, checkpoint_every=4)
+    config = tiny()
     whole = learn.train(config, tmp_path / "whole")
     (tmp_path / "part").mkdir()
-    part = learn.train(config, tmp_path / "part", max_steps=4)
-    assert int(part["step"]) == 4 and np.isnan(part["loss_J"][4:]).all()
+    part = learn.train(config, tmp_path / "part", max_steps=8)
+    assert int(part["step"]) == 8 and np.isnan(part["loss_J"][8:]).all()
     resumed = learn.train(config, tmp_path / "part")
-    assert int(resumed["step"]) == 8
+    assert int(resumed["step"]) == 16
     for a, b in zip(jax.tree.leaves(whole["net"]), jax.tree.leaves(resumed["net"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for a, b in zip(jax.tree.leaves(whole["opt"]), jax.tree.leaves(resumed["opt"])):
@@ -142,10 +142,10 @@ def write_tiny_toml(path: Path) -> Path:
     text = (ROOT / "experiments" / "learn.toml").read_text()
     text = text[: text.index("[quick]")] + (
         '[quick]\nname = "tiny"\n[quick.policy]\nhidden = [8]\n'
-        "[quick.train]\nsteps = 6\nbatch_size = 4\nwarmup_steps = 1\nn_samples = 21\n"
-        "checkpoint_every = 3\n"
-        "[quick.heldout]\nn_moves = 3\nstarts = 2\nrelaxed_iterations = 2\n"
-        "strict_iterations = 3\nreference_moves = 0\nbox_comparison_moves = 0\n"
+        "[quick.train]\nsteps = 16\nbatch_size = 8\nlearning_rate = 3e-2\nwarmup_steps = 2\n"
+        "n_samples = 21\ncheckpoint_every = 8\n"
+        "[quick.heldout]\nn_moves = 3\nstarts = 2\nrelaxed_iterations = 3\n"
+        "strict_iterations = 4\nreference_moves = 0\nbox_comparison_moves = 0\n"
     )
     path.write_text(text)
     return path
@@ -181,7 +181,7 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     )
     energy = ev.energy(jnp.asarray(rows[0]["B"]), jnp.asarray(rows[0]["C"]), move)
     assert float(energy) == pytest.approx(rows[0]["energy_J"], rel=1e-5)
-    assert summary["config"]["name"] == "tiny" and summary["training"]["steps"] == 6
+    assert summary["config"]["name"] == "tiny" and summary["training"]["steps"] == 16
     assert summary["heldout"]["timings_s"]["policy_inference_per_move"] > 0
     assert "versions" in summary["run_info"]
     policy, net, _ = learn.load_policy(out)
@@ -219,7 +219,7 @@ def test_docs_example_runs(monkeypatch):
     text = (ROOT / "docs" / "learning.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.DOTALL)
     assert blocks, "docs/learning.md has no python example"
-    small = tiny(steps=4, checkpoint_every=4)
+    small = tiny()
     monkeypatch.setattr(learn, "load_config", lambda *args, **kwargs: small)
     monkeypatch.chdir(ROOT)
     for block in blocks:

@@ -562,7 +562,8 @@ def train(
     if ckpt is not None and ckpt.exists():
         state = load_state(ckpt, state)
         state["loss_J"], state["wall_s"] = np.array(state["loss_J"]), np.array(state["wall_s"])
-    step_fn = _train_step(config)
+    # the step depends on neither the name nor the held-out settings: one compilation for all
+    step_fn = _train_step(dataclasses.replace(config, name="learn", heldout=HeldoutConfig()))
     total = config.train.steps if max_steps is None else min(max_steps, config.train.steps)
     start = int(state["step"])
     wall0 = float(state["wall_s"][start - 1]) if start else 0.0
