@@ -19,6 +19,7 @@ COMMANDS: tuple[str, ...] = (
     "calibrate",
     "model",
     "bench",
+    "learn",
 )
 
 
