@@ -16,10 +16,15 @@ def _blocks() -> list[str]:
 
 
 def test_the_section_has_its_examples():
-    assert len(_blocks()) >= 2
+    """A custom move, an optax loop, and the policy (the same code as docs/learning.md's, which
+    tests/test_learn.py executes: it trains a policy, too slow to run twice)."""
+    blocks = _blocks()
+    assert len(blocks) == 3
+    learning = (README.parent / "docs" / "learning.md").read_text()
+    assert blocks[2] == re.findall(r"```python\n(.*?)```", learning, flags=re.DOTALL)[0]
 
 
-@pytest.mark.parametrize("index", range(len(_blocks())))
+@pytest.mark.parametrize("index", range(2))
 def test_readme_example_runs(index, capsys):
     code = compile(_blocks()[index], f"README example {index + 1}", "exec")
     exec(code, {})  # noqa: S102 -- running the README's own examples is the test
