@@ -273,8 +273,8 @@ class Evaluator:
             if time_blocks is None:
                 power, tau, qd = point(self._t)
                 per_joint = trapezoid(power, self._dt)
-                peak_tau = jnp.max(jnp.abs(tau), axis=-2)
-                peak_qd = jnp.max(jnp.abs(qd), axis=-2)
+                peak_tau = timeloop.peak_abs(tau)
+                peak_qd = timeloop.peak_abs(qd)
             else:
                 batch = jnp.broadcast_shapes(B.shape, C.shape)[:-1]
                 per_joint, peak_tau, peak_qd = timeloop.reduce_over_time(
@@ -360,6 +360,8 @@ class Evaluator:
         multiple of the device count and split over the mesh, so the jitted chunk runs partitioned.
         """
         n = B.shape[0]
+        if n == 0:  # an empty batch: one valid row gives the outputs' shapes; none is returned
+            B = C = np.full((1, B.shape[-1]), 2.0)
         size = sharding.chunk_rows(n, chunk_size, 1 if self.mesh is None else self.mesh.size)
         B, _ = sharding.pad_to_multiple(B, size)
         C, _ = sharding.pad_to_multiple(C, size)

@@ -44,11 +44,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import io
 import json
 import math
 import os
-import tempfile
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from typing import Any, ClassVar, Protocol, Self, TypeVar
@@ -56,6 +57,8 @@ from typing import Any, ClassVar, Protocol, Self, TypeVar
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from baxter_jax.util.io import dumps_strict, read_json, write_bytes_atomic
 
 __all__ = [
     "BoxProblem",
@@ -70,6 +73,7 @@ __all__ = [
     "load_state",
     "problem_jit",
     "pytree_dataclass",
+    "read_checkpoint",
     "reflect_into_box",
     "resolve_aliases",
     "run",
@@ -695,42 +699,69 @@ def as_raw_key(key: jax.Array) -> jax.Array:
     return key
 
 
-def save_state(path: str | os.PathLike[str], state: Any) -> None:
-    """Write the pytree ``state`` to an ``.npz`` file (atomically: write then rename)."""
+def save_state(
+    path: str | os.PathLike[str], state: Any, meta: Mapping[str, Any] | None = None
+) -> None:
+    """Write the pytree ``state`` (and a JSON ``meta``) to one ``.npz`` file, atomically.
+
+    The state and its meta are one file, so a kill leaves the old checkpoint or the new one,
+    never parts of both. ``meta`` is strict JSON (non-finite numbers as null).
+    """
     leaves = jax.tree_util.tree_flatten_with_path(state)[0]
     arrays = {f"leaf_{i:04d}": np.asarray(v) for i, (_, v) in enumerate(leaves)}
     arrays["__paths__"] = np.array([jax.tree_util.keystr(p) for p, _ in leaves])
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".npz.tmp")
+    if meta is not None:
+        arrays["__meta__"] = np.array(dumps_strict(meta))
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def _open_npz(path: str | os.PathLike[str]) -> Any:
     try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+        return np.load(os.fspath(path))
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        raise ValueError(
+            f"checkpoint {path} is corrupt or truncated ({type(err).__name__}: {err}); "
+            "remove it to start over"
+        ) from None
+
+
+def read_state_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The meta saved with a state by :func:`save_state` ({} if none); ValueError if corrupt."""
+    with _open_npz(path) as data:
+        try:
+            if "__meta__" not in data.files:
+                return {}
+            meta = json.loads(str(data["__meta__"]))
+        except (ValueError, zipfile.BadZipFile, EOFError, OSError) as err:
+            raise ValueError(f"checkpoint {path} is corrupt ({err})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"checkpoint {path} is corrupt: its meta is not a JSON object")  # noqa: TRY004
+    return meta
 
 
 def load_state(path: str | os.PathLike[str], like_state: T) -> T:
     """Read a state written by :func:`save_state`; ``like_state`` gives structure, shapes, dtypes."""
     like_leaves = jax.tree_util.tree_flatten_with_path(like_state)[0]
-    with np.load(os.fspath(path)) as data:
-        paths = [str(p) for p in data["__paths__"]]
-        want = [jax.tree_util.keystr(p) for p, _ in like_leaves]
-        if paths != want:
-            raise ValueError(f"checkpoint {path} has fields {paths}, expected {want}")
-        out = []
-        for i, (p, like) in enumerate(like_leaves):
-            arr = data[f"leaf_{i:04d}"]
-            like = np.asarray(like)
-            if arr.shape != like.shape or arr.dtype != like.dtype:
-                raise ValueError(
-                    f"checkpoint field {jax.tree_util.keystr(p)}: got {arr.dtype}{arr.shape}, "
-                    f"expected {like.dtype}{like.shape}"
-                )
-            out.append(jnp.asarray(arr))
+    with _open_npz(path) as data:
+        try:
+            paths = [str(p) for p in data["__paths__"]]
+            want = [jax.tree_util.keystr(p) for p, _ in like_leaves]
+            if paths != want:
+                raise ValueError(f"checkpoint {path} has fields {paths}, expected {want}")
+            out = []
+            for i, (p, like) in enumerate(like_leaves):
+                arr = data[f"leaf_{i:04d}"]
+                like = np.asarray(like)
+                if arr.shape != like.shape or arr.dtype != like.dtype:
+                    raise ValueError(
+                        f"checkpoint {path} field {jax.tree_util.keystr(p)}: got "
+                        f"{arr.dtype}{arr.shape}, expected {like.dtype}{like.shape}"
+                    )
+                out.append(jnp.asarray(arr))
+        except (KeyError, zipfile.BadZipFile, EOFError, OSError) as err:
+            raise ValueError(f"checkpoint {path} is corrupt or truncated ({err})") from None
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like_state), out)
 
 
@@ -755,11 +786,57 @@ class RunOutput:
 _HISTORY_FIELDS = ("step", "best_f", "mean_f", "n_fev", "n_gev", "wall_s")
 
 
-def _write_json(path: str, obj: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh)
-    os.replace(tmp, path)
+# One file holds a checkpoint: the state, the run's identity, the step and the history.
+CHECKPOINT_FILE = "checkpoint.npz"
+_LEGACY_FILES = ("state.npz", "meta.json", "history.json")  # folders written before it
+
+
+def _history_from_json(history: Any, where: str) -> dict[str, list]:
+    """History as stored (strict JSON: +inf best/mean values as null) back to numbers."""
+    if not isinstance(history, dict) or any(
+        not isinstance(history.get(k), list) for k in _HISTORY_FIELDS
+    ):
+        raise ValueError(f"checkpoint {where} is corrupt: its history lacks {_HISTORY_FIELDS}")
+    lengths = {len(history[k]) for k in _HISTORY_FIELDS}
+    if len(lengths) != 1:
+        raise ValueError(f"checkpoint {where} is corrupt: history fields of unequal length")
+    return {
+        k: [math.inf if v is None else v for v in history[k]]
+        if k in ("best_f", "mean_f")
+        else list(history[k])
+        for k in _HISTORY_FIELDS
+    }
+
+
+def read_checkpoint(checkpoint_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The meta of the checkpoint in a folder (identity, ``step``, ``history``, ``extra``), or None.
+
+    Raises ``ValueError`` naming the file when the checkpoint is corrupt or inconsistent.
+    """
+    ckpt = os.fspath(checkpoint_dir)
+    path = os.path.join(ckpt, CHECKPOINT_FILE)
+    if os.path.exists(path):
+        meta = read_state_meta(path)
+        where = path
+    elif os.path.exists(os.path.join(ckpt, _LEGACY_FILES[0])):
+        meta = read_json(os.path.join(ckpt, "meta.json"))
+        meta["history"] = read_json(os.path.join(ckpt, "history.json"))
+        where = os.path.join(ckpt, _LEGACY_FILES[0])
+    else:
+        return None
+    step = meta.get("step")
+    if not isinstance(step, int) or isinstance(step, bool) or step < 0:
+        raise ValueError(f"checkpoint {where} is corrupt: step {step!r}")
+    meta["history"] = _history_from_json(meta.get("history"), where)
+    if len(meta["history"]["step"]) != step:
+        raise ValueError(
+            f"checkpoint {where} is inconsistent: state at step {step}, history of "
+            f"{len(meta['history']['step'])} steps (a kill between its files); remove the "
+            "checkpoint folder to start over"
+        )
+    meta.setdefault("extra", {})
+    meta["path"] = where
+    return meta
 
 
 def run(
@@ -772,6 +849,8 @@ def run(
     callback: Callable[[int, Any, dict[str, float]], bool | None] | None = None,
     checkpoint_dir: str | os.PathLike[str] | None = None,
     checkpoint_every: int = 0,
+    checkpoint_extra: Callable[[], dict[str, Any]] | None = None,
+    on_checkpoint: Callable[[dict[str, list]], None] | None = None,
 ) -> RunOutput:
     """Drive an :class:`Optimizer` for up to ``max_steps`` steps.
 
@@ -786,6 +865,12 @@ def run(
             ``checkpoint_every`` steps and at the end, and a run finds its checkpoint there and
             resumes from it. A resumed run gives bit-identical states to an uninterrupted run.
         checkpoint_every: save every k steps (0: only at the end).
+        checkpoint_extra: ``() -> dict`` of JSON data saved in each checkpoint (its ``extra``,
+            read back by :func:`read_checkpoint`), e.g. the caller's wall time so far.
+        on_checkpoint: called with the history after each checkpoint is saved.
+
+    A checkpoint is the single file ``checkpoint.npz`` (state, identity, step and history), so
+    a kill at any point leaves a consistent one; a corrupt one is refused with its name.
 
     Returns:
         :class:`RunOutput`; stops early when the optimizer's own criterion fires.
@@ -805,25 +890,27 @@ def run(
     ckpt = None if checkpoint_dir is None else os.fspath(checkpoint_dir)
     if ckpt is not None:
         os.makedirs(ckpt, exist_ok=True)
-        state_path = os.path.join(ckpt, "state.npz")
-        if os.path.exists(state_path):
-            with open(os.path.join(ckpt, "meta.json")) as fh:
-                old = json.load(fh)
-            saved_step = old.pop("step")
+        saved = read_checkpoint(ckpt)
+        if saved is not None:
+            old = {k: saved.get(k) for k in meta}
             if old != meta:
                 raise ValueError(f"checkpoint in {ckpt} is for {old}, not for {meta}")
-            state = load_state(state_path, state)
-            with open(os.path.join(ckpt, "history.json")) as fh:
-                history = json.load(fh)
-            start = int(saved_step)
+            state = load_state(saved["path"], state)
+            history = saved["history"]
+            start = saved["step"]
             wall0 = history["wall_s"][-1] if history["wall_s"] else 0.0
 
     def save(step: int) -> None:
         if ckpt is None:
             return
-        save_state(os.path.join(ckpt, "state.npz"), state)
-        _write_json(os.path.join(ckpt, "history.json"), history)
-        _write_json(os.path.join(ckpt, "meta.json"), {**meta, "step": step})
+        extra = {} if checkpoint_extra is None else checkpoint_extra()
+        record = {**meta, "step": step, "history": history, "extra": extra}
+        save_state(os.path.join(ckpt, CHECKPOINT_FILE), state, record)
+        for name in _LEGACY_FILES:  # superseded by the file just written
+            if os.path.exists(os.path.join(ckpt, name)):
+                os.remove(os.path.join(ckpt, name))
+        if on_checkpoint is not None:
+            on_checkpoint(history)
 
     t0 = time.perf_counter()
     stop = "max_steps"

@@ -24,7 +24,20 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-__all__ = ["blocks", "reduce_over_time"]
+__all__ = ["blocks", "peak_abs", "reduce_over_time"]
+
+
+def peak_abs(x: Array, axis: int = -2) -> Array:
+    """max |x| over ``axis``, NaN wherever an entry is NaN (at every batch size and device).
+
+    XLA's vectorized CPU max-reduction drops NaN for batches of 8 or more (an all-NaN
+    trajectory then peaks at -inf and passes every limit), so NaN is carried explicitly.
+    """
+    return jnp.where(jnp.any(jnp.isnan(x), axis=axis), jnp.nan, jnp.max(jnp.abs(x), axis=axis))
+
+
+def _nan_maximum(a: Array, b: Array) -> Array:
+    return jnp.where(jnp.isnan(a) | jnp.isnan(b), jnp.nan, jnp.maximum(a, b))
 
 
 def blocks(times: np.ndarray, block: int) -> tuple[np.ndarray, np.ndarray]:
@@ -60,8 +73,8 @@ def reduce_over_time(
         energy, peak_tau, peak_qd = carry
         power, tau, qd = point(t_blocks[i])
         energy = energy + jnp.einsum("k,...kj->...j", w_blocks[i], power)
-        peak_tau = jnp.maximum(peak_tau, jnp.max(jnp.abs(tau), axis=-2))
-        peak_qd = jnp.maximum(peak_qd, jnp.max(jnp.abs(qd), axis=-2))
+        peak_tau = _nan_maximum(peak_tau, peak_abs(tau))
+        peak_qd = _nan_maximum(peak_qd, peak_abs(qd))
         return energy, peak_tau, peak_qd
 
     zeros = jnp.zeros(shape, dtype)

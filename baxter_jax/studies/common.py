@@ -19,10 +19,25 @@ from baxter_jax import params
 from baxter_jax.energy import EnergyReport, Evaluator, Task, bounds_violations
 from baxter_jax.util.batching import pad_to_multiple
 
-__all__ = ["REFERENCE_SETS", "evaluate_record", "evaluate_rows", "evaluator_for", "feasible"]
+__all__ = [
+    "MAX_ANGLE_STEP_DEG",
+    "REFERENCE_SETS",
+    "check_time_grid",
+    "evaluate_record",
+    "evaluate_rows",
+    "evaluator_for",
+    "feasible",
+    "largest_angle_step_deg",
+]
 
 # The study's coefficient sets every optimum is compared with (params.COEFFICIENT_SETS).
 REFERENCE_SETS = ("nominal", "paper-ga", "paper-gs")
+# A time grid resolves a move when no joint angle changes by more than this between consecutive
+# samples. Measured in float64 against 4801 samples (docs/cost-and-constraints.md): the nominal
+# at 41 samples takes steps of 11.3 deg with its energy within 7e-5 and its peaks within 0.4 %;
+# the Table 5 optimum at 41 samples (15.5 deg steps) has its peak velocity 3 % low, at 61
+# (10.3 deg) within 0.1 %; at 2 or 3 samples (60-120 deg steps) the energy is 0 or 12 J, not 29.8 J.
+MAX_ANGLE_STEP_DEG = 12.0
 
 
 def evaluator_for(
@@ -72,6 +87,29 @@ def evaluate_rows(evaluator: Evaluator, B: np.ndarray, C: np.ndarray) -> EnergyR
     return type(report)(*(np.asarray(f)[:n] for f in report))
 
 
+def largest_angle_step_deg(evaluator: Evaluator, B, C) -> np.ndarray:
+    """The largest change of any joint angle between consecutive samples (deg), (...,)."""
+    q = np.asarray(evaluator.joint_states(np.asarray(B), np.asarray(C))[0])
+    return np.degrees(np.abs(np.diff(q, axis=-2))).max(axis=(-2, -1))
+
+
+def check_time_grid(evaluator: Evaluator) -> None:
+    """Refuse a time grid that does not resolve the nominal move (see :data:`MAX_ANGLE_STEP_DEG`).
+
+    Raises ``ValueError`` with the numbers (samples, t_f, the largest step) before any work.
+    """
+    B, C = (np.asarray(v, np.float64) for v in params.COEFFICIENT_SETS["nominal"])
+    step = float(largest_angle_step_deg(evaluator, B, C))
+    if not step <= MAX_ANGLE_STEP_DEG:
+        task = evaluator.task
+        raise ValueError(
+            f"the time grid does not resolve the move: {task.n_samples} samples over "
+            f"t_f = {task.t_final_s:g} s move a joint of the nominal trajectory by {step:.1f} deg "
+            f"between consecutive samples (at most {MAX_ANGLE_STEP_DEG:g} deg resolves it); "
+            "use more samples or a shorter t_f"
+        )
+
+
 def evaluate_record(
     evaluator: Evaluator, B, C, name: str = "optimized", report: EnergyReport | None = None
 ) -> dict[str, Any]:
@@ -81,6 +119,8 @@ def evaluate_record(
         report = evaluate_rows(evaluator, B[None], C[None])
         report = type(report)(*(f[0] for f in report))
     violations = bounds_violations(B, C)
+    step = float(largest_angle_step_deg(evaluator, B, C))
+    numbers = [report.energy_J, report.peak_abs_torque_Nm, report.peak_abs_velocity_rad_s]
     return {
         "coefficients": name,
         "B": B.tolist(),
@@ -93,6 +133,9 @@ def evaluate_record(
         "torque_limit_ok": bool(report.torque_limit_ok),
         "velocity_limit_ok": bool(report.velocity_limit_ok),
         "arrival_ok": bool(report.arrival_ok),
+        "finite": bool(all(np.all(np.isfinite(np.asarray(x))) for x in numbers)),
+        "largest_angle_step_deg": step,
+        "time_grid_ok": bool(step <= MAX_ANGLE_STEP_DEG),
         "within_paper_bounds": not violations,
         "bounds_violations": violations,
         "settings": evaluator.settings(),
@@ -100,5 +143,15 @@ def evaluate_record(
 
 
 def feasible(record: dict[str, Any]) -> bool:
-    """Whether an evaluation record meets every strict constraint (torque, velocity, arrival)."""
-    return bool(record["torque_limit_ok"] and record["velocity_limit_ok"] and record["arrival_ok"])
+    """Whether an evaluation record meets every strict constraint (torque, velocity, arrival).
+
+    A non-finite result (NaN/inf energy or peaks) or a move the time grid does not resolve
+    (its peaks are no maxima) is never feasible.
+    """
+    return bool(
+        record["torque_limit_ok"]
+        and record["velocity_limit_ok"]
+        and record["arrival_ok"]
+        and record.get("finite", True)
+        and record.get("time_grid_ok", True)
+    )

@@ -15,8 +15,9 @@ writes to its folder:
 - ``best.json``: the best point (B, C), its energy, the full ``evaluate --json`` report,
   ``feasible_strict``, evaluations, wall time and the reference energies (nominal, Table 5);
 - ``minima.json`` (multistart): the distinct local minima, best first;
-- ``checkpoint/``: the optimizer state and history (saved every ``checkpoint_every`` steps and at
-  the end) and the wall time spent so far; ``resume_dir`` continues from it, bit-identically to
+- ``checkpoint/checkpoint.npz``: one file with the optimizer state, history and the wall time
+  spent so far (saved every ``checkpoint_every`` steps and at the end, so a kill leaves a
+  consistent checkpoint); ``resume_dir`` continues from it, bit-identically to
   an uninterrupted run with the same seed (``wall_s`` adds up the parts).
 
 Budgets. Defaults (``budget=None``): GA with the study's settings (population 200 in 4
@@ -60,13 +61,14 @@ from baxter_jax.optim import base, cmaes, ga, multistart
 from baxter_jax.problem import PRESETS, VARIABLE_NAMES, Formulation, make_problem
 from baxter_jax.studies.common import (
     REFERENCE_SETS,
+    check_time_grid,
     evaluate_record,
     evaluate_rows,
     evaluator_for,
     feasible,
 )
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import write_json_atomic, write_text_atomic
+from baxter_jax.util.io import claim_results_dir, read_run, write_json_atomic, write_text_atomic
 from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["DEFAULT_OPTIONS", "METHODS", "optimize", "optimizer_config"]
@@ -178,6 +180,13 @@ def _total_steps(method: str, config: Any) -> int:
     return config.max_generations
 
 
+def _saving_percent(energy_J: float, nominal_J: float) -> float | None:
+    """100 (1 - E / E_nominal), or None where it is no number (a zero or non-finite nominal)."""
+    if not (math.isfinite(nominal_J) and nominal_J > 0 and math.isfinite(energy_J)):
+        return None
+    return 100.0 * (1.0 - energy_J / nominal_J)
+
+
 def _check_int(name: str, value: Any, low: int, high: int | None = None) -> None:
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
     if not ok or value < low or (high is not None and value > high):
@@ -242,6 +251,7 @@ def optimize(
     )
     config = optimizer_config(method, budget, options)
     evaluator = evaluator or evaluator_for()
+    check_time_grid(evaluator)
     identity = _json_normal(
         {
             "method": method,
@@ -254,41 +264,74 @@ def optimize(
         }
     )
 
+    claim = None
     if resume_dir is not None:
         resume_dir = os.fspath(resume_dir)
         if out_dir is not None and os.path.abspath(os.fspath(out_dir)) != os.path.abspath(
             resume_dir
         ):
             raise ValueError(f"--out {out_dir} and --resume {resume_dir} must be the same folder")
-        config_path = os.path.join(resume_dir, "config.json")
-        if not os.path.isfile(config_path):
-            raise ValueError(f"cannot resume: {resume_dir} holds no run (no config.json)")
-        with open(config_path) as fh:
-            stored = json.load(fh)
-        run = stored.get("run", {})
-        if isinstance(run.get("optimizer_config"), dict) and run.get("method") in METHODS:
-            # folders written before the options were renamed (tolfun, bounds, ftol ...)
-            run["optimizer_config"] = METHODS[run["method"]].Config.resolve_aliases(
-                run["optimizer_config"]
-            )
-        if run != identity:
-            old = stored.get("run", {})
-            diff = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
-            details = "; ".join(
-                f"{k}: stored {old.get(k)!r}, now {identity.get(k)!r}" for k in diff
-            )
-            raise ValueError(f"cannot resume {resume_dir}: it is a different run ({details})")
+        stored = read_run(resume_dir, "optimize")
+        _check_same_run(resume_dir, stored, identity)
         out_dir = resume_dir
-    elif out_dir is not None:
+    if out_dir is not None:
         out_dir = os.fspath(out_dir)
-        if os.path.exists(os.path.join(out_dir, "config.json")):
-            raise ValueError(
-                f"{out_dir} already holds a run; continue it with --resume {out_dir} "
-                "or choose another --out folder"
-            )
-        os.makedirs(out_dir, exist_ok=True)
-        stored = {"run": identity, "parts": []}
+        claim = claim_results_dir(out_dir, "optimize", resume=resume_dir is not None)
+        if resume_dir is None:
+            stored = {"run": identity, "parts": []}
+    try:
+        return _optimize_in(
+            out_dir,
+            stored if out_dir is not None else None,
+            method,
+            preset,
+            seed,
+            budget,
+            config,
+            evaluator,
+            formulation,
+            max_steps,
+            resume_dir is not None,
+            checkpoint_every,
+            progress,
+            t_start,
+        )
+    finally:
+        if claim is not None:
+            claim.release()
 
+
+def _check_same_run(folder: str, stored: dict[str, Any], identity: dict[str, Any]) -> None:
+    """Refuse to resume ``folder`` when its stored run differs from ``identity``."""
+    run = stored["run"]
+    if isinstance(run.get("optimizer_config"), dict) and run.get("method") in METHODS:
+        # folders written before the options were renamed (tolfun, bounds, ftol ...)
+        run["optimizer_config"] = METHODS[run["method"]].Config.resolve_aliases(
+            run["optimizer_config"]
+        )
+    if run != identity:
+        diff = sorted(k for k in set(run) | set(identity) if run.get(k) != identity.get(k))
+        details = "; ".join(f"{k}: stored {run.get(k)!r}, now {identity.get(k)!r}" for k in diff)
+        raise ValueError(f"cannot resume {folder}: it is a different run ({details})")
+
+
+def _optimize_in(
+    out_dir: str | None,
+    stored: dict[str, Any] | None,
+    method: str,
+    preset: str,
+    seed: int,
+    budget: int | None,
+    config: Any,
+    evaluator: Evaluator,
+    formulation: Formulation,
+    max_steps: int | None,
+    resuming: bool,
+    checkpoint_every: int,
+    progress: bool,
+    t_start: float,
+) -> dict[str, Any]:
+    """The run of :func:`optimize` once its folder (if any) is claimed."""
     problem = _problem(evaluator, formulation)
     module = METHODS[method]
     total = _total_steps(method, config)
@@ -299,33 +342,25 @@ def optimize(
     if ckpt is not None:
         stored.setdefault("parts", []).append(run_info())
         write_json_atomic(os.path.join(out_dir, "config.json"), stored)
-        wall_path = os.path.join(ckpt, "wall.json")
-        if os.path.isfile(wall_path):
-            with open(wall_path) as fh:
-                wall_before = float(json.load(fh)["wall_s"])
-        history_path = os.path.join(ckpt, "history.json")  # written by optim.run
-        if resume_dir is not None and os.path.isfile(history_path):
-            with open(history_path) as fh:
-                saved = json.load(fh)
-            if saved["step"] and saved["n_fev"][-1] + saved["n_gev"][-1] >= cap:
-                steps = len(saved["step"])  # the budget ended it: reload, do not step again
+        saved = base.read_checkpoint(ckpt) if resuming and os.path.isdir(ckpt) else None
+        if saved is not None:
+            wall_before = float(saved["extra"].get("wall_s", 0.0))
+            if (
+                saved["step"]
+                and saved["history"]["n_fev"][-1] + saved["history"]["n_gev"][-1] >= cap
+            ):
+                steps = saved["step"]  # the budget ended it: reload, do not step again
 
     label = f"{method}/{preset}/seed {seed}"
     bar = ProgressBar(label, total) if progress else None
 
-    def save_progress(history: dict[str, list]) -> None:
-        wall_s = wall_before + time.perf_counter() - t_start
-        write_json_atomic(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
-        _write_history(os.path.join(out_dir, "history.csv"), history)
+    def wall_so_far() -> dict[str, float]:
+        return {"wall_s": wall_before + time.perf_counter() - t_start}
 
     def callback(step: int, state: Any, record: dict[str, float]) -> bool:
-        count = record["n_fev"] + record["n_gev"]
         if bar is not None:
             bar.update(step, f"best {record['best_f']:.6f} J  evals {record['n_fev']}")
-        if ckpt is not None and checkpoint_every and step % checkpoint_every == 0:
-            with open(os.path.join(ckpt, "history.json")) as fh:  # optim.run just saved it
-                save_progress(json.load(fh))
-        return count >= cap
+        return record["n_fev"] + record["n_gev"] >= cap
 
     if progress:
         sys.stderr.write(f"{label}: compiling and evaluating the start points...\n")
@@ -340,6 +375,10 @@ def optimize(
         callback=callback,
         checkpoint_dir=ckpt,
         checkpoint_every=checkpoint_every,
+        checkpoint_extra=wall_so_far,
+        on_checkpoint=None
+        if out_dir is None
+        else lambda history: _write_history(os.path.join(out_dir, "history.csv"), history),
     )
     if bar is not None:
         bar.close()
@@ -381,7 +420,7 @@ def optimize(
         "complete": bool(complete),
         "wall_s": wall_s,
         "references_J": references,
-        "saving_vs_nominal_percent": 100.0 * (1.0 - energy / references["nominal"]),
+        "saving_vs_nominal_percent": _saving_percent(energy, references["nominal"]),
         "beats": {name: bool(energy < e) for name, e in references.items()},
         "report": record,
         "out_dir": out_dir,
@@ -406,7 +445,6 @@ def optimize(
         ]
     if out_dir is not None:
         _write_history(os.path.join(out_dir, "history.csv"), history)
-        write_json_atomic(os.path.join(ckpt, "wall.json"), {"wall_s": wall_s})
         write_json_atomic(os.path.join(out_dir, "best.json"), best)
         if method == "multistart":
             write_json_atomic(os.path.join(out_dir, "minima.json"), best["minima"])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import jax
@@ -13,7 +12,7 @@ import pytest
 from optim_problems import D, cut_sphere_relaxed, nan_sphere, rastrigin, sphere_in
 
 from baxter_jax.optim import BoxProblem, cmaes, ga, load_state, multistart, run, save_state
-from baxter_jax.optim.base import reflect_into_box
+from baxter_jax.optim.base import read_checkpoint, reflect_into_box
 
 # (module, problem factory, config, total steps, interruption step)
 CASES = {
@@ -153,7 +152,7 @@ def test_resume_is_bit_identical(name: str, tmp_path: Path) -> None:
     full = run(mod, key, problem, cfg, max_steps=total)
 
     ckpt = _killed_run(mod, key, problem, cfg, total, cut, tmp_path / name)
-    saved = json.loads((ckpt / "meta.json").read_text())["step"]
+    saved = read_checkpoint(ckpt)["step"]
     assert saved == cut - cut % 2
     resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=ckpt, checkpoint_every=2)
     assert _leaves_equal(resumed.state, full.state)
@@ -183,7 +182,7 @@ def test_resume_across_the_relaxation_restart(name: str, tmp_path: Path) -> None
     assert np.all(np.isinf(full.history["best_f"][: switch - 1]))
 
     ckpt = _killed_run(mod, key, problem, cfg, total, cut, tmp_path / name)
-    saved = load_state(ckpt / "state.npz", full.state)
+    saved = load_state(ckpt / "checkpoint.npz", full.state)
     assert int(saved.phase) == 0  # the checkpoint is from the relaxation stage
     resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=ckpt, checkpoint_every=2)
     assert _leaves_equal(resumed.state, full.state)
