@@ -39,14 +39,16 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return bench
 
 
-def _counts(text: str) -> list[int]:
-    """Comma-separated positive integers (batch sizes)."""
+def _counts(text: str, option: str, *, required: bool) -> list[int]:
+    """Comma-separated positive integers (batch sizes); ``required``: at least one."""
     try:
         values = [int(b) for b in text.split(",") if b.strip()]
     except ValueError:
         raise ValueError(f"batch sizes must be comma-separated integers, got {text!r}") from None
     if any(v < 1 for v in values):
         raise ValueError(f"batch sizes must be >= 1, got {text!r}")
+    if required and not values:
+        raise ValueError(f"{option} needs at least one batch size, got {text!r}")
     return values
 
 
@@ -58,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise ValueError(f"unknown backend(s) {unknown}; expected some of rnea, mjx, lagrange")
     run_benchmark(
-        batches=_counts(args.batches),
-        grad_batches=_counts(args.grad_batches),
+        batches=_counts(args.batches, "--batches", required=True),
+        grad_batches=_counts(args.grad_batches, "--grad-batches", required=False),
         backends=backends,
         dtype="float64" if args.x64 else "float32",
         chunk_size=args.chunk_size,

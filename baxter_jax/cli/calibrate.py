@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from baxter_jax import params
 from baxter_jax.cli.common import add_device_options
 from baxter_jax.physics.dynamics import BACKENDS
+from baxter_jax.util.io import dumps_strict
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
         jax.config.update("jax_enable_x64", True)  # the calibration is defined in float64
     result = calibrate_spring_stiffness(backend=args.backend)
     if args.json:
-        print(json.dumps({**result, **run_info()}))
+        print(dumps_strict({**result, **run_info()}))
         return 0
     print(
         f"E_nominal(k = 0) = {result['energy_at_k0_J']:.6f} J; target {result['target_energy_J']} J"

@@ -150,10 +150,17 @@ def spring_stiffness(args: argparse.Namespace) -> float:
     return params.SPRING_STIFFNESS_N_M
 
 
-def evaluator_from_args(args: argparse.Namespace, dtype: str | None = None):
-    """The (cached) Evaluator of the model options; dtype default: float64 with --x64."""
-    from baxter_jax.studies.common import evaluator_for
+def evaluator_from_args(
+    args: argparse.Namespace, dtype: str | None = None, *, gradient: bool = False
+):
+    """The (cached) Evaluator of the model options; dtype default: float64 with --x64.
 
+    Refuses, before building it, a sample count whose chunks do not fit in memory (``gradient``:
+    the command also takes gradients).
+    """
+    from baxter_jax.studies.common import check_memory, evaluator_for
+
+    check_memory(args.backend, args.samples, gradient)
     return evaluator_for(
         backend=args.backend,
         dtype=dtype or ("float64" if args.x64 else "float32"),

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import warnings
 from typing import Any
@@ -17,7 +16,7 @@ from baxter_jax.cli.common import (
     seven_floats,
     spring_stiffness,
 )
-from baxter_jax.util.io import finite_or_none
+from baxter_jax.util.io import dumps_strict
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -42,7 +41,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from baxter_jax.energy import Evaluator, Task
-    from baxter_jax.studies.common import evaluate_record
+    from baxter_jax.studies.common import MAX_ANGLE_STEP_DEG, check_memory, evaluate_record
     from baxter_jax.util.info import run_info
 
     if (args.B is None) != (args.C is None):
@@ -52,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         np.array(v)
         for v in ((args.B, args.C) if args.B is not None else params.COEFFICIENT_SETS[args.coeffs])
     )
+    check_memory(args.backend, args.samples)
     ev = Evaluator(
         Task(t_final_s=args.tf, n_samples=args.samples),
         params.ArmParams().replace(spring_stiffness=spring_stiffness(args)),
@@ -65,10 +65,18 @@ def run(args: argparse.Namespace) -> int:
     out = {**evaluate_record(ev, B, C, name, report=r), **run_info()}
     violations = out["bounds_violations"]
     # A non-finite result (e.g. C so large that t^C overflows float32) is no number to report.
-    out["finite"] = bool(np.all(np.isfinite(out["energy_per_joint_J"] + out["peak_abs_torque_Nm"])))
     status = 0 if out["finite"] else 1
+    if not out["time_grid_ok"]:
+        print(
+            f"warning: the time grid does not resolve this move: a joint moves "
+            f"{out['largest_angle_step_deg']:.1f} deg between consecutive samples (at most "
+            f"{MAX_ANGLE_STEP_DEG:g} deg resolves it; {ev.task.n_samples} samples over "
+            f"{ev.task.t_final_s:g} s); the energy and peaks are not meaningful, use more "
+            "--samples or a shorter --tf",
+            file=sys.stderr,
+        )
     if args.json:
-        print(json.dumps(finite_or_none(out), allow_nan=False))
+        print(dumps_strict(out))
         return status
     print(
         f"Baxter left arm, coefficients '{name}', {ev.backend} backend, {ev.dtype}, "

@@ -26,8 +26,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.write:
         print(write_asset())
-        return 0
-    if args.check:
+        if not args.check:
+            return 0
+    if args.check:  # after --write too: the check then confirms what was written
         asset = Path(ASSET_PATH)
         same = asset.exists() and asset.read_text() == mjcf_xml()
         print(

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import json
-import os
+import sys
 from typing import Any
 
 from baxter_jax.cli.common import (
@@ -17,6 +16,7 @@ from baxter_jax.cli.common import (
 from baxter_jax.problem import PRESETS
 from baxter_jax.studies.optimization import METHODS, optimize
 from baxter_jax.util.info import run_info
+from baxter_jax.util.io import dumps_strict, read_run
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -70,28 +70,42 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--resume", metavar="DIR", help="continue the run stored in DIR")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    parser.set_defaults(handler=run)
+    # None marks a model option not given, so a resume can tell it from the stored run's value
+    parser.set_defaults(handler=run, **dict.fromkeys(_MODEL_KEYS))
     return parser
 
 
+# The model options as their names in config.json's "model"; None marks an option not given.
+_MODEL_KEYS = {
+    "backend": "backend",
+    "tf": "t_final_s",
+    "samples": "n_samples",
+    "energy_measure": "energy_measure",
+}
+
+
 def _resumed_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Fill the options left at their defaults from the resumed run's config.json."""
-    defaults = model_option_defaults()
-    path = os.path.join(args.resume, "config.json")
-    if not os.path.isfile(path):
-        raise ValueError(f"cannot resume: {args.resume} holds no run (no config.json)")
-    with open(path) as fh:
-        stored = json.load(fh).get("run", {})
+    """Fill the options not given from the resumed run's config.json; refuse ones that differ."""
+    stored = read_run(args.resume, "optimize")["run"]
     model = stored.get("model", {})
     if model.get("dtype") == "float64" and not args.x64:
         raise ValueError(f"the run in {args.resume} is float64: resume it with --x64")
-    for name, key in (
-        ("backend", "backend"),
-        ("tf", "t_final_s"),
-        ("samples", "n_samples"),
-        ("energy_measure", "energy_measure"),
-    ):
-        if getattr(args, name) == defaults[name] and key in model:
+    given = {name: getattr(args, name) for name in _MODEL_KEYS}
+    if args.no_spring or args.spring_stiffness is not None:
+        given["spring_stiffness"] = 0.0 if args.no_spring else args.spring_stiffness
+    keys = {**_MODEL_KEYS, "spring_stiffness": "spring_stiffness_N_m"}
+    differ = [
+        f"--{name.replace('_', '-')} {value!r} (stored {model[keys[name]]!r})"
+        for name, value in given.items()
+        if value is not None and keys[name] in model and value != model[keys[name]]
+    ]
+    if differ:
+        raise ValueError(
+            f"cannot resume {args.resume} with other settings: {', '.join(differ)}; "
+            "leave them out to continue the stored run"
+        )
+    for name, key in _MODEL_KEYS.items():
+        if getattr(args, name) is None and key in model:
             setattr(args, name, model[key])
     if not args.no_spring and args.spring_stiffness is None and "spring_stiffness_N_m" in model:
         args.spring_stiffness = model["spring_stiffness_N_m"]
@@ -112,33 +126,60 @@ def run(args: argparse.Namespace) -> int:
     """`baxter-jax optimize`: run, write the folder, print a summary or one JSON object."""
     if args.resume is not None:
         _resumed_settings(args)
+    for name, value in model_option_defaults().items():
+        if getattr(args, name, None) is None and name in _MODEL_KEYS:
+            setattr(args, name, value)
     if args.method is None:
         raise ValueError("--method is required (ga, cmaes or multistart) unless --resume DIR")
     method = args.method
     preset = "paper" if args.preset is None else args.preset
     seed = 0 if args.seed is None else args.seed
-    evaluator = evaluator_from_args(args)
-    best = optimize(
-        method,
-        preset,
-        seed,
-        args.budget,
-        options=dict(args.option),
-        evaluator=evaluator,
-        penalty_weight_J=args.penalty_weight,
-        max_steps=args.max_steps,
-        out_dir=args.out,
-        resume_dir=args.resume,
-        checkpoint_every=args.checkpoint_every,
-        progress=not args.no_progress,
-    )
+    if args.penalty_weight is not None and preset != "strict" and args.resume is None:
+        print(
+            f"note: --penalty-weight applies to the strict preset only; ignored on '{preset}'",
+            file=sys.stderr,
+        )
+    evaluator = evaluator_from_args(args, gradient=method == "multistart")
+    folder = args.resume or args.out
+    try:
+        best = optimize(
+            method,
+            preset,
+            seed,
+            args.budget,
+            options=dict(args.option),
+            evaluator=evaluator,
+            penalty_weight_J=args.penalty_weight,
+            max_steps=args.max_steps,
+            out_dir=args.out,
+            resume_dir=args.resume,
+            checkpoint_every=args.checkpoint_every,
+            progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        where = f" Continue with: baxter-jax optimize --resume {folder}" if folder else ""
+        print(f"\ninterrupted; the last checkpoint is kept.{where}", file=sys.stderr)
+        return 130
+    # A best point whose energy or peaks are NaN/inf is no result (reported, exit 1).
+    status = 0 if best["report"]["finite"] else 1
+    if status:
+        print(
+            "error: the best point's energy or peaks are not finite (NaN or inf); it is "
+            "reported as infeasible. Try --x64 or other settings",
+            file=sys.stderr,
+        )
     if args.json:
-        print(json.dumps({**best, **run_info()}))
-        return 0
+        print(dumps_strict({**best, **run_info()}))
+        return status
     refs = best["references_J"]
+    saving = best["saving_vs_nominal_percent"]
     print(
         f"{method} on preset '{preset}', seed {seed}: best energy {best['best_energy_J']:.6f} J "
-        f"({best['saving_vs_nominal_percent']:.3f} % below nominal {refs['nominal']:.6f} J)"
+        + (
+            f"({saving:.3f} % below nominal {refs['nominal']:.6f} J)"
+            if saving is not None
+            else f"(nominal {refs['nominal']:.6f} J)"
+        )
     )
     print(
         f"Table 5 in this model: paper-ga {refs['paper-ga']:.6f} J, paper-gs "
@@ -156,4 +197,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"distinct local minima: {len(best['minima'])}")
     if best["out_dir"]:
         print(f"results in {best['out_dir']}")
-    return 0
+    return status

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from baxter_jax.cli.common import add_device_options, options_record
@@ -19,7 +18,7 @@ from baxter_jax.studies.sensitivity import (
     write_outputs,
 )
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import new_results_dir
+from baxter_jax.util.io import dumps_strict, new_results_dir
 
 
 def _sample_count(text: str) -> int:
@@ -94,8 +93,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run `baxter-jax sensitivity` (after the CLI has set up JAX's device and precision)."""
-    if args.out:
-        new_results_dir(args.out)  # refused before any work, never overwritten
+    claim = new_results_dir(args.out) if args.out else None  # refused before any work
+    try:
+        return _run(args)
+    finally:
+        if claim is not None:
+            claim.release()
+
+
+def _run(args: argparse.Namespace) -> int:
     evaluator = None
     if args.function == "energy":
         args.preset = args.preset or "paper"  # the default box, recorded in config.json
@@ -115,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         config = {"options": options_record(args), "evaluator": rec.get("evaluator"), **run_info()}
         write_outputs(args.out, rec, result, config)
     if args.json:
-        print(json.dumps(rec))
+        print(dumps_strict(rec))
         return 0
     print(format_summary(rec))
     if args.out:

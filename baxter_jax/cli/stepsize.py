@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from baxter_jax.cli.common import (
@@ -15,6 +14,7 @@ from baxter_jax.cli.common import (
     options_record,
 )
 from baxter_jax.problem import PRESETS
+from baxter_jax.studies.common import check_time_grid
 from baxter_jax.studies.stepsize import (
     DEFAULT_MAX_ITERATIONS,
     DEFAULT_N_STARTS,
@@ -25,7 +25,7 @@ from baxter_jax.studies.stepsize import (
     write_outputs,
 )
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import new_results_dir
+from baxter_jax.util.io import dumps_strict, new_results_dir
 
 
 def _steps_arg(text: str) -> tuple[float, ...]:
@@ -90,9 +90,17 @@ def run(args: argparse.Namespace) -> int:
 
     if not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)  # the study is defined in float64
-    if args.out:
-        new_results_dir(args.out)  # refused before any work, never overwritten
-    evaluator = evaluator_from_args(args, dtype="float64")
+    claim = new_results_dir(args.out) if args.out else None  # refused before any work
+    try:
+        return _run(args)
+    finally:
+        if claim is not None:
+            claim.release()
+
+
+def _run(args: argparse.Namespace) -> int:
+    evaluator = evaluator_from_args(args, dtype="float64", gradient=True)
+    check_time_grid(evaluator)
     rec = stepsize_study(
         args.steps,
         preset=args.preset,
@@ -111,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
             {"options": options, "config": rec["config"], "model": rec["model"], **run_info()},
         )
     if args.json:
-        print(json.dumps({**rec, **run_info()}))
+        print(dumps_strict({**rec, **run_info()}))
         return 0
     print(
         f"step-size study, preset '{rec['preset']}', seed {rec['seed']}, "

@@ -239,7 +239,7 @@ def check_range(
         isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))
     ):
         raise ValueError(message)
-    bad = math.isnan(float(value)) or (math.isinf(float(value)) and high is not None)
+    bad = not math.isfinite(float(value))  # an option is a number: never NaN or +-inf
     if low is not None:
         bad |= value <= low if low_open else value < low
     if high is not None:

@@ -34,7 +34,7 @@ from baxter_jax.physics.dynamics import BACKENDS
 from baxter_jax.problem import PRESETS
 from baxter_jax.studies.optimization import METHODS as OPTIMIZERS
 from baxter_jax.studies.optimization import optimizer_config
-from baxter_jax.studies.stepsize import DEFAULT_STEPS
+from baxter_jax.studies.stepsize import DEFAULT_STEPS, stepsize_config
 
 METHODS = tuple(OPTIMIZERS)
 
@@ -240,6 +240,10 @@ class StepsizeConfig:
         object.__setattr__(self, "seed", _number("stepsize.seed", self.seed, 0, integer=True))
         if not isinstance(self.options, Mapping):
             raise _fail("stepsize.options", f"expected a table, got {self.options!r}")
+        try:  # every option checked now, not when the stage starts
+            stepsize_config(self.n_starts, self.max_iterations, dict(self.options))
+        except (ValueError, TypeError) as err:
+            raise _fail("stepsize.options", str(err)) from None
         object.__setattr__(self, "options", dict(self.options))
 
 

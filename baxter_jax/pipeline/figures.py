@@ -11,7 +11,7 @@ in radians and SI units, ready for a joint-trajectory controller.
 from __future__ import annotations
 
 import csv
-import json
+import io
 import math
 import os
 from collections.abc import Mapping
@@ -27,6 +27,7 @@ import numpy as np
 
 from baxter_jax import params
 from baxter_jax.energy import Evaluator, Task, trapezoid, validate_coefficients
+from baxter_jax.util.io import write_figure_atomic, write_json_atomic, write_text_atomic
 
 __all__ = [
     "CONVERGENCE_COLUMNS",
@@ -117,10 +118,11 @@ def export_trajectory(
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     csv_path = stem.with_name(stem.name + ".csv")
-    with open(csv_path, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(columns)
-        writer.writerows(table.tolist())  # floats as repr: shortest exact round trip
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(columns)
+    writer.writerows(table.tolist())  # floats as repr: shortest exact round trip
+    write_text_atomic(csv_path, buffer.getvalue())
 
     report = evaluator.evaluate(B[None], C[None])
     per_joint = {
@@ -155,9 +157,7 @@ def export_trajectory(
         **flags,
         "settings": evaluator.settings(),
     }
-    with open(stem.with_name(stem.name + ".json"), "w") as fh:
-        json.dump(record, fh, indent=1)
-        fh.write("\n")
+    write_json_atomic(stem.with_name(stem.name + ".json"), record)
     return record
 
 
@@ -213,7 +213,7 @@ def _energy_per_joint_J(evaluator: Evaluator, traj: dict[str, np.ndarray]) -> np
 def _save(fig: plt.Figure, path: str | os.PathLike[str]) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=DPI)
+    write_figure_atomic(fig, out, dpi=DPI)
     plt.close(fig)
     return out
 

@@ -37,9 +37,21 @@ import numpy as np
 
 from baxter_jax import params
 from baxter_jax.pipeline.experiment import Experiment, to_toml
-from baxter_jax.studies.common import evaluate_record, evaluator_for, feasible
+from baxter_jax.studies.common import (
+    check_memory,
+    check_time_grid,
+    evaluate_record,
+    evaluator_for,
+    feasible,
+)
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import write_json_atomic, write_text_atomic
+from baxter_jax.util.io import (
+    claim_results_dir,
+    holds_run,
+    read_run,
+    write_json_atomic,
+    write_text_atomic,
+)
 from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["STAGES", "run_experiment"]
@@ -127,9 +139,7 @@ def _optimize(run: _Run) -> None:
         folder = run.out / "optimize" / preset / method / f"seed{seed}"
         if key not in done:
             kwargs = (
-                {"resume_dir": folder}
-                if (folder / "config.json").is_file()
-                else {"out_dir": folder}
+                {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
             )
             best = optimize(
                 method,
@@ -452,23 +462,76 @@ def run_experiment(
         raise ValueError("run_experiment needs jax_enable_x64 on (the CLI turns it on)")
     out = Path(out_dir)
     config = json.loads(json.dumps(experiment.to_dict()))
-    if resume:
-        path = out / "results.json"
-        if not path.is_file():
-            raise ValueError(f"cannot resume: {out} holds no run (no results.json)")
-        results = json.loads(path.read_text())
-        diff = _differences(results.get("config", {}), config)
-        if diff:
-            raise ValueError(
-                f"cannot resume {out}: it is a different experiment ({'; '.join(diff)})"
-            )
-    else:
-        if (out / "results.json").exists():
-            raise ValueError(
-                f"{out} already holds a run; continue it with --resume {out} or choose another --out"
-            )
-        results = {"config": config, "stages": {}, "parts": []}
-    out.mkdir(parents=True, exist_ok=True)
+    # Everything checkable is checked before the folder is claimed: the config validated itself
+    # when it was built (every table, stage options included), the time grid here.
+    task = experiment.task
+    check_memory(experiment.numerics.backend, task.n_samples, gradient=True)
+    check_time_grid(
+        evaluator_for(
+            backend=experiment.numerics.backend,
+            dtype="float64",
+            t_final_s=task.t_final_s,
+            n_samples=task.n_samples,
+            spring_stiffness=task.spring_stiffness_N_m,
+            energy_measure=task.energy_measure,
+            start_deg=task.start_deg,
+            end_deg=task.end_deg,
+        )
+    )
+    claim = claim_results_dir(out, "experiment", resume=resume)
+    try:
+        if resume:
+            results = read_run(out, "experiment")
+            _check_resumable(out, results, config)
+            results["config"] = config
+            results.setdefault("stages", {})
+            results.setdefault("parts", [])
+        else:
+            results = {"config": config, "stages": {}, "parts": []}
+        return _run_stages(experiment, out, results, progress)
+    finally:
+        claim.release()
+
+
+# The stages whose work depends on each table of the config (top-level keys: every stage).
+_TABLE_STAGES = {
+    "optimize": ("optimize",),
+    "sensitivity": ("sensitivity",),
+    "stepsize": ("stepsize",),
+    "export": ("export",),
+    "description": ("report",),
+}
+# What a stage's partial work leaves in results.json before the stage is done.
+_PARTIAL = {"optimize": "optimize_runs", "sensitivity": "sensitivity", "stepsize": "stepsize"}
+
+
+def _started(results: dict[str, Any], stage: str) -> bool:
+    return stage in results.get("stages", {}) or bool(results.get(_PARTIAL.get(stage, ""), None))
+
+
+def _check_resumable(out: Path, results: dict[str, Any], config: dict[str, Any]) -> None:
+    """Refuse a changed config unless every change is in a table whose stages have not started."""
+    stored = results["config"]
+    if not isinstance(results.get("stages", {}), dict):
+        raise ValueError(  # noqa: TRY004 (a corrupt file: the CLI reports ValueErrors)
+            f"{out / 'results.json'} is corrupt: its 'stages' is not a JSON object"
+        )
+    blocking = []
+    for key in sorted(set(stored) | set(config)):
+        diff = _differences({key: stored.get(key)}, {key: config.get(key)})
+        if diff and any(_started(results, st) for st in _TABLE_STAGES.get(key, STAGES)):
+            blocking += diff
+    if blocking:
+        raise ValueError(
+            f"cannot resume {out}: it is a different experiment ({'; '.join(blocking)}); only "
+            "tables of stages not yet started may change"
+        )
+
+
+def _run_stages(
+    experiment: Experiment, out: Path, results: dict[str, Any], progress: bool
+) -> dict[str, Any]:
+    """Run the stages not yet done into the claimed folder ``out``."""
     write_text_atomic(out / "config.toml", to_toml(experiment))
     results["parts"].append(run_info())
     results["provenance"] = results["parts"][0]
@@ -485,10 +548,16 @@ def run_experiment(
             continue
         run.log(f"[{i + 1}/{len(todo)}] {stage}")
         t0 = time.perf_counter()
-        STAGE_FUNCTIONS[stage](run)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            STAGE_FUNCTIONS[stage](run)
+        notes = _stage_notes(caught)
+        for note in notes:
+            run.log(f"  note: {note}")
         results["stages"][stage] = {
             "status": "done",
             "wall_s": state.get("wall_s", 0.0) + time.perf_counter() - t0,
+            **({"notes": notes} if notes else {}),
         }
         results["total_wall_s"] = sum(s["wall_s"] for s in results["stages"].values())
         run.save()
@@ -497,3 +566,16 @@ def run_experiment(
         f"(all parts: {results['total_wall_s']:.1f} s); report: {out / 'report.md'}"
     )
     return results
+
+
+def _stage_notes(caught: list[warnings.WarningMessage]) -> list[str]:
+    """A stage's warnings, each distinct one once: the bounds notes merged into one line."""
+    bounds, notes = [], []
+    prefix = "coefficients outside the study's bounds (Eqs. 11-15): "
+    for w in caught:
+        text = str(w.message)
+        if text.startswith(prefix):
+            bounds += [v for v in text.removeprefix(prefix).split("; ") if v not in bounds]
+        elif text not in notes:
+            notes.append(text)
+    return ([prefix + "; ".join(bounds)] if bounds else []) + notes

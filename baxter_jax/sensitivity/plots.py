@@ -14,6 +14,7 @@ import numpy as np
 
 from baxter_jax.sensitivity.gradient import GradientResult
 from baxter_jax.sensitivity.sobol import SobolResult
+from baxter_jax.util.io import write_figure_atomic
 
 __all__ = ["plot_gradient_sensitivity", "plot_sobol"]
 
@@ -21,7 +22,7 @@ __all__ = ["plot_gradient_sensitivity", "plot_sobol"]
 def _save(fig: plt.Figure, path: str | Path) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150, bbox_inches="tight")
+    write_figure_atomic(fig, out, dpi=150, bbox_inches="tight")
     plt.close(fig)
     return out
 

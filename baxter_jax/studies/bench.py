@@ -7,7 +7,6 @@ timed separately as compile time. Results go to a JSON file with the device, ver
 
 from __future__ import annotations
 
-import json
 import pathlib
 import re
 import time
@@ -21,6 +20,7 @@ from baxter_jax import params
 from baxter_jax.energy import Evaluator
 from baxter_jax.physics.model import mj_model
 from baxter_jax.util.info import run_info
+from baxter_jax.util.io import write_json_atomic
 
 
 def _random_batch(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -160,4 +160,4 @@ def _write(path: pathlib.Path, rows: list[dict]) -> None:
         "t_final_s": params.T_FINAL_S,
         "rows": rows,
     }
-    path.write_text(json.dumps(record, indent=1))
+    write_json_atomic(path, record)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import os
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -16,12 +17,20 @@ import jax
 import numpy as np
 
 from baxter_jax import params
-from baxter_jax.energy import EnergyReport, Evaluator, Task, bounds_violations
+from baxter_jax.energy import (
+    EnergyReport,
+    Evaluator,
+    Task,
+    bounds_violations,
+    default_chunk_size,
+    default_time_block,
+)
 from baxter_jax.util.batching import pad_to_multiple
 
 __all__ = [
     "MAX_ANGLE_STEP_DEG",
     "REFERENCE_SETS",
+    "check_memory",
     "check_time_grid",
     "evaluate_record",
     "evaluate_rows",
@@ -93,15 +102,57 @@ def largest_angle_step_deg(evaluator: Evaluator, B, C) -> np.ndarray:
     return np.degrees(np.abs(np.diff(q, axis=-2))).max(axis=(-2, -1))
 
 
+# Device memory per live (candidate, time sample) point, measured on one H100 at the default
+# chunk sizes (energy.default_chunk_size): MJX energy 2.3 GB for 1024 x 1201 points (1.9 kB), its
+# reverse-mode gradient 10.5 GB (8.5 kB); the other backends need less.
+BYTES_PER_POINT = {"energy": 2_000, "gradient": 8_500}
+
+
+def estimated_memory_bytes(backend: str, n_samples: int, gradient: bool = False) -> int:
+    """Upper estimate of the device memory (bytes) one chunk of an Evaluator of these settings
+    needs (default chunk sizes and time blocks of the device; ``gradient``: value+gradient too)."""
+    block = min(default_time_block(backend, n_samples), n_samples)
+    looped = block < n_samples
+    chunk = default_chunk_size(backend, looped=looped)
+    need = chunk * block * BYTES_PER_POINT["energy"]
+    if gradient:
+        grad = default_chunk_size(backend, gradient=True) * n_samples
+        need = max(need, grad * BYTES_PER_POINT["gradient"])
+    return int(need)
+
+
+def device_memory_bytes() -> int:
+    """Memory of the default device: a GPU's limit, or the host's physical memory on the CPU."""
+    device = jax.devices()[0]
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(backend: str, n_samples: int, gradient: bool = False) -> None:
+    """Refuse a sample count whose chunks cannot fit in the device's memory, before any work.
+
+    :func:`estimated_memory_bytes` against :func:`device_memory_bytes`; ``ValueError`` with the
+    numbers. Call it before building the Evaluator (its time grid alone is n_samples floats).
+    """
+    need, have = estimated_memory_bytes(backend, n_samples, gradient), device_memory_bytes()
+    if need > have:
+        raise ValueError(
+            f"{n_samples} samples need about {need / 1e9:.3g} GB of device memory per chunk of "
+            f"candidates, more than the {have / 1e9:.3g} GB there are; use fewer samples"
+        )
+
+
 def check_time_grid(evaluator: Evaluator) -> None:
     """Refuse a time grid that does not resolve the nominal move (see :data:`MAX_ANGLE_STEP_DEG`).
 
     Raises ``ValueError`` with the numbers (samples, t_f, the largest step) before any work.
     """
+    task = evaluator.task
     B, C = (np.asarray(v, np.float64) for v in params.COEFFICIENT_SETS["nominal"])
     step = float(largest_angle_step_deg(evaluator, B, C))
     if not step <= MAX_ANGLE_STEP_DEG:
-        task = evaluator.task
         raise ValueError(
             f"the time grid does not resolve the move: {task.n_samples} samples over "
             f"t_f = {task.t_final_s:g} s move a joint of the nominal trajectory by {step:.1f} deg "

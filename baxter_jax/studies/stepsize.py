@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from baxter_jax.util.io import write_json_atomic, write_text_atomic
+from baxter_jax.util.io import write_figure_atomic, write_json_atomic, write_text_atomic
 
 DEFAULT_STEPS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 # The runner's multistart defaults (baxter_jax.studies.optimization.DEFAULT_OPTIONS["multistart"]).
@@ -69,6 +69,7 @@ __all__ = [
     "format_table",
     "parse_steps",
     "plot_stepsize",
+    "stepsize_config",
     "stepsize_study",
     "write_outputs",
 ]
@@ -174,6 +175,27 @@ def _warm_up(problem: Any, config: Any, seed: int) -> float:
     return time.perf_counter() - t0
 
 
+def stepsize_config(
+    n_starts: int, max_iterations: int, options: dict[str, Any] | None = None
+) -> Any:
+    """The study's multistart Config: its defaults, then ``options`` (checked), then the counts."""
+    from baxter_jax.optim import multistart
+
+    options = dict(options or {})
+    for key in ("gradient", "fd_step"):
+        if key in options:
+            raise ValueError(f"options may not set {key!r}: the study sets it per setting")
+    merged = {
+        "n_sobol": 512,
+        "n_uniform": 512,
+        "iterations_per_step": 5,
+        **options,
+        "n_starts": n_starts,
+        "max_iterations": max_iterations,
+    }
+    return multistart.Config.from_dict(merged)
+
+
 def stepsize_study(
     steps: Sequence[float] = DEFAULT_STEPS,
     *,
@@ -206,7 +228,6 @@ def stepsize_study(
     """
     import jax
 
-    from baxter_jax.optim import multistart
     from baxter_jax.problem import PRESETS, make_problem
     from baxter_jax.studies.common import evaluator_for
 
@@ -221,19 +242,7 @@ def stepsize_study(
     evaluator = evaluator if evaluator is not None else evaluator_for(dtype="float64")
     if evaluator.dtype != "float64":
         raise ValueError(f"the step-size study needs a float64 evaluator, got {evaluator.dtype}")
-    options = dict(options or {})
-    for key in ("gradient", "fd_step"):
-        if key in options:
-            raise ValueError(f"options may not set {key!r}: the study sets it per setting")
-    merged = {
-        "n_sobol": 512,
-        "n_uniform": 512,
-        "iterations_per_step": 5,
-        **options,
-        "n_starts": n_starts,
-        "max_iterations": max_iterations,
-    }
-    config = multistart.Config.from_dict(merged)
+    config = stepsize_config(n_starts, max_iterations, options)
 
     t_start = time.perf_counter()
     problem = make_problem(preset, evaluator)
@@ -430,7 +439,7 @@ def plot_stepsize(rec: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150, bbox_inches="tight")
+    write_figure_atomic(fig, out, dpi=150, bbox_inches="tight")
     plt.close(fig)
     return out
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import io
 import json
 import math
 import os
@@ -85,6 +86,14 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
 def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, indent: int = 1) -> Path:
     """Write ``obj`` as strict JSON (non-finite floats become null), atomically."""
     return write_text_atomic(path, dumps_strict(obj, indent=indent) + "\n")
+
+
+def write_figure_atomic(fig: Any, path: str | os.PathLike[str], **savefig: Any) -> Path:
+    """``fig.savefig`` (a Matplotlib figure) into ``path`` atomically; the suffix names the format."""
+    path = Path(path)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format=path.suffix.lstrip(".") or "png", **savefig)
+    return write_bytes_atomic(path, buffer.getvalue())
 
 
 def read_json(path: str | os.PathLike[str], kind: type = dict) -> Any:
@@ -186,7 +195,12 @@ def claim_results_dir(
             raise ValueError(f"cannot resume: {path} holds no run")
         read_run(path, kind)
     elif path.is_dir():
-        held = sorted(p.name for p in path.iterdir() if p.name != LOCK_NAME)
+        # the lock and a killed writer's temp files do not count (the temp files are removed)
+        held = sorted(
+            p.name
+            for p in path.iterdir()
+            if p.name != LOCK_NAME and not p.name.endswith(TMP_SUFFIX)
+        )
         if held and kind is not None and holds_run(path, kind):
             raise ValueError(
                 f"{path} already holds a run; continue it with --resume {path} "
