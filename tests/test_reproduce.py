@@ -221,8 +221,9 @@ def test_interrupted_run_resumes_to_the_same_numbers(tiny_run, tiny, tmp_path, m
     monkeypatch.undo()
     with pytest.raises(ValueError, match="already holds a run"):
         reproduce.run_experiment(tiny, out, progress=False)
-    other = dataclasses.replace(tiny, export=ex.ExportConfig(rate_hz=50.0))
-    with pytest.raises(ValueError, match=r"export.rate_hz: stored 100.0, now 50.0"):
+    # a change to a stage already run is refused (one not yet started may change: test_faults)
+    other = dataclasses.replace(tiny, optimize=dataclasses.replace(tiny.optimize, seeds=(0, 1)))
+    with pytest.raises(ValueError, match=r"optimize.seeds: stored \[0\], now \[0, 1\]"):
         reproduce.run_experiment(other, out, resume=True, progress=False)
     resumed = reproduce.run_experiment(tiny, out, resume=True, progress=False)
     assert len(resumed["parts"]) == 2

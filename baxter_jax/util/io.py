@@ -212,7 +212,7 @@ def claim_results_dir(
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"--out {path} cannot be created: {err.strerror or err}") from None
+        raise ValueError(f"--out {path} cannot be written: {err.strerror or err}") from None
     claim = ResultsDir(path, _lock(path))
     _remove_stray_tmp(path)
     return claim
