@@ -16,6 +16,7 @@ import sys
 import warnings
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -275,7 +276,7 @@ def test_inconsistent_legacy_checkpoint_is_refused(tmp_path):
     [
         ("config.json", b"[]", "config.json is corrupt: expected a JSON object"),
         ("config.json", b'{"run": 5}', "config.json is corrupt: its 'run'"),
-        ("config.json", b'{"run": {"meth', "config.json is corrupt (not JSON"),
+        ("config.json", b'{"run": {"meth', r"config.json is corrupt \(not JSON"),
         ("checkpoint/checkpoint.npz", "half", "checkpoint.npz is corrupt or truncated"),
         ("checkpoint/checkpoint.npz", b"PK\x03\x04garbage", "checkpoint.npz is corrupt"),
     ],
@@ -437,10 +438,9 @@ def test_nan_peaks_at_every_batch_size(time_block):
     B, C = NOMINAL
     C = C.copy()
     C[0] = 50.0  # t^C overflows float32: every sample of S0 is NaN
-    for n in (1, 7, 8, 16, 33):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            r = ev.evaluate(np.tile(B, (n, 1)), np.tile(C, (n, 1)))
+    report = jax.jit(ev.report)  # the optimizers' path: one batch of any size, no padding
+    for n in (1, 7, 8, 16):
+        r = report(jnp.tile(jnp.asarray(B), (n, 1)), jnp.tile(jnp.asarray(C), (n, 1)))
         assert np.all(np.isnan(r.peak_abs_torque_Nm[:, 0])), n
         assert np.all(np.isnan(r.peak_abs_velocity_rad_s[:, 0])), n
         assert not r.torque_limit_ok.any() and not r.velocity_limit_ok.any(), n

@@ -532,11 +532,11 @@ def _run_stages(
     experiment: Experiment, out: Path, results: dict[str, Any], progress: bool
 ) -> dict[str, Any]:
     """Run the stages not yet done into the claimed folder ``out``."""
-    write_text_atomic(out / "config.toml", to_toml(experiment))
     results["parts"].append(run_info())
     results["provenance"] = results["parts"][0]
     run = _Run(experiment, out, results, progress)
-    run.save()
+    run.save()  # first: a folder holding results.json is resumable, whatever a kill left out
+    write_text_atomic(out / "config.toml", to_toml(experiment))
     start = time.perf_counter()
     todo = [s for s in STAGES if not _skipped(experiment, s)]
     for i, stage in enumerate(todo):
