@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from baxter_jax.util.io import dumps_strict, read_json, write_bytes_atomic
+from baxter_jax.util.io import TMP_SUFFIX, dumps_strict, read_json, write_bytes_atomic
 
 __all__ = [
     "BoxProblem",
@@ -890,6 +890,9 @@ def run(
     ckpt = None if checkpoint_dir is None else os.fspath(checkpoint_dir)
     if ckpt is not None:
         os.makedirs(ckpt, exist_ok=True)
+        stale = os.path.join(ckpt, CHECKPOINT_FILE + TMP_SUFFIX)
+        if os.path.exists(stale):  # a killed save's half-written temp file
+            os.remove(stale)
         saved = read_checkpoint(ckpt)
         if saved is not None:
             old = {k: saved.get(k) for k in meta}
