@@ -255,8 +255,8 @@ def energy_report(
         if time_block is None or time_block >= n_samples:
             power, tau, qd = point(jnp.asarray(times, dtype))
             per_joint = trapezoid(power, (times[-1] - times[0]) / (n_samples - 1))
-            peak_tau = jnp.max(jnp.abs(tau), axis=-2)
-            peak_qd = jnp.max(jnp.abs(qd), axis=-2)
+            peak_tau = timeloop.peak_abs(tau)
+            peak_qd = timeloop.peak_abs(qd)
         else:
             t_blocks, w_blocks = (jnp.asarray(a, dtype) for a in timeloop.blocks(times, time_block))
             lead = () if scale is None else scale.shape + (1,)
@@ -569,6 +569,8 @@ class Evaluator:
         multiple of the device count and split over the mesh, so the jitted chunk runs partitioned.
         """
         n = B.shape[0]
+        if n == 0:  # an empty batch: one valid row gives the outputs' shapes; none is returned
+            B = C = np.full((1, B.shape[-1]), 2.0)
         size = sharding.chunk_rows(n, chunk_size, 1 if self.mesh is None else self.mesh.size)
         B, _ = sharding.pad_to_multiple(B, size)
         C, _ = sharding.pad_to_multiple(C, size)

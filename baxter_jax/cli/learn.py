@@ -11,7 +11,7 @@ from typing import Any
 
 from baxter_jax.cli.common import add_device_options
 from baxter_jax.studies.learn import LearnConfig, load_config, run_learn
-from baxter_jax.util.io import new_results_dir
+from baxter_jax.util.io import claim_results_dir
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -60,12 +60,14 @@ def run(args: argparse.Namespace) -> int:
         folder = Path(args.resume)
     else:
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S")
-        folder = new_results_dir(args.out or f"results/{config.name}-{stamp}")
+        folder = Path(args.out or f"results/{config.name}-{stamp}")
 
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    summary = run_learn(config, folder, resume=args.resume is not None, log=log)
+    # claimed before any work: a new folder, or a learn run to resume (never overwritten)
+    with claim_results_dir(folder, "learn", resume=args.resume is not None):
+        summary = run_learn(config, folder, resume=args.resume is not None, log=log)
     h = summary["heldout"]
     log(
         f"{folder}: held-out mean gap {h['mean_gap_percent']} % over "

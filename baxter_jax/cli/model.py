@@ -36,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
     if args.write:
         for _, _, write in assets:
             print(write())
-        return 0
-    if args.check:
+        if not args.check:
+            return 0
+    if args.check:  # after --write too: the check then confirms what was written
         status = 0
         for path, generate, _ in assets:
             same = Path(path).exists() and Path(path).read_text() == generate()

@@ -111,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
     if (args.render or args.video) and args.out is None:
         raise ValueError("--render and --video write files: give a results folder with --out DIR")
     label, B, C, task = _coefficients(args)
-    out = new_results_dir(args.out) if args.out is not None else None
+    claim = new_results_dir(args.out) if args.out is not None else None  # before any work
+    out = None if claim is None else claim.path
     result, rollout = simulate_rollout(
         B,
         C,

@@ -26,6 +26,7 @@ import numpy as np
 from baxter_jax import params
 from baxter_jax.energy import Evaluator, trapezoid, validate_coefficients
 from baxter_jax.studies.export import JOINT_LABELS
+from baxter_jax.util.io import write_figure_atomic
 
 __all__ = [
     "CONVERGENCE_COLUMNS",
@@ -96,7 +97,7 @@ def _energy_per_joint_J(evaluator: Evaluator, traj: dict[str, np.ndarray]) -> np
 def _save(fig: plt.Figure, path: str | os.PathLike[str]) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=DPI)
+    write_figure_atomic(fig, out, dpi=DPI)
     plt.close(fig)
     return out
 

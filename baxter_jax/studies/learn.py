@@ -984,7 +984,7 @@ def run_learn(
 ) -> dict[str, Any]:
     """Train (resumably), evaluate the held-out moves, write the results folder; the summary.
 
-    ``folder`` must be new and empty (see ``util.io.new_results_dir``) unless ``resume``, in
+    ``folder`` must be new and empty (the CLI claims it with ``util.io.claim_results_dir``) unless ``resume``, in
     which case its config.json must hold the same config. Writes config.json, params.npz,
     training.csv, heldout.json, training_curve.png, gap_histogram.png, summary.json.
     """
