@@ -54,6 +54,11 @@ def _mul(a: Scalar, b: Scalar) -> Scalar:
     return a * b
 
 
+def scale(x: Scalar, s: Scalar) -> Scalar:
+    """x * s, with an exact constant 0 of x kept as the constant 0 (so the graph skips it)."""
+    return _mul(x, s)
+
+
 def _neg(v: Vec) -> Vec:
     return tuple(_mul(-1.0, x) for x in v)
 
