@@ -17,6 +17,7 @@ COMMANDS: tuple[str, ...] = (
     "stepsize",
     "simulate",
     "calibrate",
+    "identify",
     "model",
     "bench",
 )

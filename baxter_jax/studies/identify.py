@@ -786,3 +786,117 @@ def _headline_lines(headline: dict[str, Any]) -> list[str]:
             f"{'yes' if r['feasible_strict'] else 'no'} |"
         )
     return lines
+
+
+def run_identification(
+    out_dir: str,
+    families: Sequence[str] = tuple(FAMILIES),
+    *,
+    n_samples: int = params.N_SAMPLES,
+    n_starts: int = 8,
+    n_iterations: int = 60,
+    seed: int = 0,
+    sobol_n: int = 256,
+    headline_budget: int = 0,
+) -> dict[str, Any]:
+    """The `baxter-jax identify` run: identified.json, sensitivity.json, section.md and plots in
+    a new folder ``out_dir``. Returns the records, the section lines and the folder."""
+    import time
+
+    from baxter_jax.util.io import new_results_dir, write_json_atomic, write_text_atomic
+
+    folder = new_results_dir(out_dir)
+    t0 = time.perf_counter()
+    identified = identify(
+        families, n_samples=n_samples, n_starts=n_starts, n_iterations=n_iterations, seed=seed
+    )
+    records = [r.to_dict() for r in identified]
+    write_json_atomic(folder / "identified.json", records)
+    timings = {"identify_s": time.perf_counter() - t0}
+    ours = ours_summary(n_samples)
+    sensitivity = None
+    if sobol_n > 0:
+        t1 = time.perf_counter()
+        sensitivity = {
+            "local": local_sensitivity(n_samples),
+            "sobol": sobol_sensitivity(sobol_n, seed, n_samples),
+        }
+        timings["sensitivity_s"] = time.perf_counter() - t1
+        write_json_atomic(
+            folder / "sensitivity.json",
+            {
+                "ranges": RANGES,
+                "local": {
+                    k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                    for k, v in sensitivity["local"].items()
+                },
+                "sobol": sensitivity["sobol"],
+            },
+        )
+    headline = None
+    if headline_budget > 0:
+        fitted = [r for r in identified if r.plausible] or identified
+        chosen = min(fitted, key=lambda r: sum(abs(v) for v in r.residuals.values()))
+        t2 = time.perf_counter()
+        headline = headline_in_model(chosen.model, budget=headline_budget, n_samples=n_samples)
+        headline["family"] = chosen.family
+        timings["headline_s"] = time.perf_counter() - t2
+        write_json_atomic(folder / "headline.json", headline)
+    section = identification_section(records, ours, sensitivity=sensitivity, headline=headline)
+    write_text_atomic(folder / "section.md", "\n".join(section) + "\n")
+    plot_shares(folder / "energy-shares.png", records, ours)
+    write_json_atomic(
+        folder / "run.json",
+        {
+            "families": list(families),
+            "n_samples": n_samples,
+            "n_starts": n_starts,
+            "n_iterations": n_iterations,
+            "seed": seed,
+            "sobol_n": sobol_n,
+            "headline_budget": headline_budget,
+            "timings_s": timings,
+            "ours": {
+                "energies_J": ours["energies_J"],
+                "share": np.asarray(ours["share"]).tolist(),
+                "saving_percent": ours["saving_percent"],
+                "projected_gradient_norm_J": ours["projected_gradient_norm_J"],
+                "dE_dB_nominal": np.asarray(ours["dE_dB_nominal"]).tolist(),
+            },
+        },
+    )
+    return {"identified": records, "section": section, "dir": str(folder)}
+
+
+def plot_shares(path, identified: Sequence[dict[str, Any]], ours: dict[str, Any]):
+    """Per-joint share of the nominal energy: ours, each identified family, and the study's claim
+    (S0 dominates: the study gives no numbers, so its claim is drawn as a marker on S0)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = ["ours"] + [r["family"] for r in identified]
+    shares = [np.asarray(ours["share"])] + [
+        np.array([r["energy_share"][j] for j in params.JOINT_NAMES]) for r in identified
+    ]
+    x = np.arange(params.N_JOINTS)
+    width = 0.8 / len(names)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k, (name, share) in enumerate(zip(names, shares)):
+        ax.bar(x + (k - (len(names) - 1) / 2) * width, 100 * share, width, label=name)
+    ax.annotate(
+        "study: S0 dominates",
+        (0, 100 * max(s[0] for s in shares)),
+        xytext=(0.5, 90),
+        arrowprops={"arrowstyle": "->"},
+    )
+    ax.set_xticks(x, [j.upper() for j in params.JOINT_NAMES])
+    ax.set_ylabel("share of the nominal energy (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7)
+    ax.set_title("Per-joint energy of the nominal trajectory")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

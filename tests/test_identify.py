@@ -1,0 +1,148 @@
+"""Model parameters as a traced input (physics/parametric.py) and the identification (studies/identify.py)."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from conftest import rel_err
+
+from baxter_jax import COEFFICIENT_SETS, Evaluator, Task, energy_report, mj_model
+from baxter_jax.cli.app import build_parser
+from baxter_jax.physics import parametric
+from baxter_jax.physics.parametric import ModelParams
+from baxter_jax.studies import identify
+
+N_T = 121  # a short grid: every check here compares two computations on the same grid
+TASK = Task(n_samples=N_T)
+
+
+@pytest.fixture(scope="module")
+def torque():
+    return parametric.torque_with_params()
+
+
+def _random_model(rng) -> ModelParams:
+    return ModelParams(
+        jnp.asarray(rng.uniform(0.8, 1.2, 7)),
+        jnp.asarray(rng.uniform(-0.02, 0.02, (7, 3))),
+        jnp.asarray(rng.uniform(0.0, 0.5, 7)),
+        jnp.asarray(rng.uniform(0.0, 2.0, 7)),
+        jnp.asarray(rng.uniform(0.0, 4000.0)),
+    )
+
+
+def _energy_fn(torque, B, C):
+    def energy(x):
+        model = ModelParams.from_flat(x)
+        fun = lambda q, qd, qdd: torque(q, qd, qdd, model)
+        return energy_report(B, C, TASK, torque=fun, n_samples=N_T).energy_J
+
+    return energy
+
+
+def test_default_params_give_todays_energies(torque):
+    B, C = (jnp.asarray(np.array(v)) for v in zip(*COEFFICIENT_SETS.values()))
+    base = ModelParams.default()
+    fun = lambda q, qd, qdd: torque(q, qd, qdd, base)
+    e = jax.jit(lambda b, c: energy_report(b, c, TASK, torque=fun, n_samples=N_T).energy_J)(B, C)
+    ev = Evaluator(TASK, dtype="float64")
+    ref = jax.jit(ev.energy)(B, C)
+    assert rel_err(e, ref) <= 1e-12
+
+
+def test_torques_match_c_mujoco_with_the_same_parameters(rng, torque):
+    f = jax.jit(torque)
+    for _ in range(2):
+        model = _random_model(rng)
+        m = mj_model(parametric.arm_params(model))
+        d = mujoco.MjData(m)
+        q = rng.uniform(-np.pi, np.pi, (16, 7))
+        qd = rng.uniform(-3, 3, (16, 7))
+        qdd = rng.uniform(-10, 10, (16, 7))
+        tau = np.asarray(f(q, qd, qdd, model))
+        for i in range(16):
+            d.qpos[:], d.qvel[:], d.qacc[:] = q[i], qd[i], qdd[i]
+            mujoco.mj_inverse(m, d)
+            assert rel_err(tau[i], d.qfrc_inverse) <= 1e-10
+
+
+def test_parameter_gradients_match_central_differences(rng, torque):
+    B, C = (jnp.asarray(v) for v in COEFFICIENT_SETS["paper-gs"])
+    energy = jax.jit(_energy_fn(torque, B, C))
+    x0 = jnp.asarray(np.asarray(_random_model(rng).flat))
+    grad = np.asarray(jax.jit(jax.grad(_energy_fn(torque, B, C)))(x0))
+    names = identify.parameter_names()
+    # one entry of every field, on joints that move in this trajectory
+    for name in ("mass_scale_s1", "com_offset_m_e0_y", "armature_kg_m2_s0"):
+        i = names.index(name)
+        h = 1e-5 * max(1.0, abs(float(x0[i])))
+        e = np.zeros(x0.size)
+        e[i] = h
+        fd = (float(energy(x0 + e)) - float(energy(x0 - e))) / (2 * h)
+        assert abs(grad[i] - fd) <= 1e-6 * max(1.0, abs(fd)), (name, grad[i], fd)
+    for name in ("damping_N_m_s_rad_w0", "spring_stiffness_N_m"):
+        i = names.index(name)
+        h = 1e-4 * max(1.0, abs(float(x0[i])))
+        e = np.zeros(x0.size)
+        e[i] = h
+        fd = (float(energy(x0 + e)) - float(energy(x0 - e))) / (2 * h)
+        assert abs(grad[i] - fd) <= 1e-6 * max(abs(fd), 1e-3), (name, grad[i], fd)
+
+
+def test_arm_params_round_trip_and_plausibility():
+    base = ModelParams.default()
+    check = identify.plausibility(base)
+    assert check["valid"] and check["within_ranges"]
+    assert float(identify.distance(base)) == 0.0
+    heavy = ModelParams(base.mass_scale.at[0].set(-1.0), *list(vars(base).values())[1:])
+    assert not identify.plausibility(heavy)["checks"]["masses_positive"]
+    far = ModelParams(
+        base.mass_scale, base.com_offset_m.at[2, 0].set(1.0), *list(vars(base).values())[2:]
+    )
+    assert not identify.plausibility(far)["checks"]["com_inside_link"]
+    damped = ModelParams(
+        *list(vars(base).values())[:3], base.damping_N_m_s_rad + 3.0, base.spring_stiffness_N_m
+    )
+    assert identify.plausibility(damped)["valid"]
+    assert not identify.plausibility(damped)["within_ranges"]
+    assert np.isclose(float(identify.distance(damped)), np.sqrt(7) * 1.5)
+
+
+def test_synthetic_identification_recovers_known_parameters(torque):
+    """Energies computed with known parameters, recovered from them (two unknowns, three energies:
+    GA and GS move together under every parameter, so the third direction is ill-conditioned)."""
+    names = identify.parameter_names()
+    free = ("damping_N_m_s_rad_s0", "spring_stiffness_N_m")
+    mask = np.isin(np.array(names), free)
+    truth = np.asarray(ModelParams.default().flat).copy()
+    truth[names.index("damping_N_m_s_rad_s0")] = 1.2
+    truth[names.index("spring_stiffness_N_m")] = 2000.0
+    model = ModelParams.from_flat(jnp.asarray(truth))
+    e = jax.jit(lambda m: identify.study_results(m, torque, N_T)["energy_J"])(model)
+    targets = dict(zip(identify.SETS, map(float, e)))
+    (found,) = identify.identify(
+        {"synthetic": mask},
+        targets_J=targets,
+        n_samples=N_T,
+        n_starts=2,
+        n_iterations=25,
+        weights=identify.Weights(energy_tol=1e-6, distance=1e-12),
+    )
+    x = np.asarray(found.model.flat)
+    for name in free:
+        i = names.index(name)
+        assert abs(x[i] - truth[i]) <= 1e-4 * abs(truth[i]), (name, x[i], truth[i])
+    assert max(abs(r) for r in found.residuals.values()) <= 1e-6
+    record = found.to_dict()
+    assert set(record["parameters"]) == {n for n, _ in parametric.FIELDS}
+    assert set(record["energies_J"]) == {"nominal", "paper-ga", "paper-gs"}
+    ours = identify.ours_summary(N_T)
+    lines = identify.identification_section([record], ours)
+    assert lines[0] == "## Which model explains the study's numbers"
+    assert any(line.startswith("| synthetic |") for line in lines)
+
+
+def test_cli_parser_has_identify():
+    args = build_parser().parse_args(["identify", "--out", "x", "--families", "damping"])
+    assert args.families == "damping" and callable(args.handler)
