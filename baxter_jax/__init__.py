@@ -7,6 +7,7 @@ Public API (everything else may change without notice):
     ArmParams, JOINT_NAMES, COEFFICIENT_SETS, box_bounds   parameters with their sources (params.py)
     joint_states, arrival_error_deg      S-curve trajectories (physics/trajectory.py)
     torque_fn, dh_frames                 inverse dynamics backends (physics/dynamics.py)
+    ModelParams, torque_with_params      model parameters as a traced input (physics/parametric.py)
     mjcf_xml, mj_model, ASSET_PATH       the MJCF model (physics/model.py)
     calibrate_spring_stiffness           the spring calibration (studies/calibrate.py)
     make_problem, Formulation            the optimization problem (problem.py)
@@ -31,6 +32,7 @@ from baxter_jax.energy import (
 from baxter_jax.params import COEFFICIENT_SETS, JOINT_NAMES, ArmParams, box_bounds
 from baxter_jax.physics.dynamics import dh_frames, torque_fn
 from baxter_jax.physics.model import ASSET_PATH, mj_model, mjcf_xml
+from baxter_jax.physics.parametric import ModelParams, torque_with_params
 from baxter_jax.physics.trajectory import arrival_error_deg, joint_states
 from baxter_jax.problem import Formulation, make_problem
 from baxter_jax.studies.calibrate import calibrate_spring_stiffness
@@ -44,6 +46,7 @@ __all__ = [
     "EnergyReport",
     "Evaluator",
     "Formulation",
+    "ModelParams",
     "Move",
     "Task",
     "arrival_error_deg",
@@ -62,6 +65,7 @@ __all__ = [
     "optimize",
     "penalty",
     "torque_fn",
+    "torque_with_params",
     "valid_inputs",
     "validate_coefficients",
 ]
