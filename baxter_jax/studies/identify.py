@@ -759,11 +759,11 @@ def headline_in_model(
                     "seed": seed,
                     "method": method,
                     "best_energy_J": best["best_energy_J"],
-                    "saving_percent": best.get("saving_percent"),
-                    "B": best.get("best_B"),
-                    "C": best.get("best_C"),
-                    "feasible_strict": best.get("feasible_strict"),
-                    "evaluations": best.get("evaluations"),
+                    "saving_percent": best["saving_percent"],
+                    "B": best["B"],
+                    "C": best["C"],
+                    "feasible_strict": best["feasible_strict"],
+                    "evaluations": best["evaluations"],
                 }
             )
     return {"runs": runs, "budget": budget, "method": method}
