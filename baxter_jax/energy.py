@@ -254,7 +254,8 @@ def energy_report(
     with jax.default_matmul_precision(precision):
         if time_block is None or time_block >= n_samples:
             power, tau, qd = point(jnp.asarray(times, dtype))
-            per_joint = trapezoid(power, (times[-1] - times[0]) / (n_samples - 1))
+            # a Python float: weakly typed, so a float32 report stays float32 under x64
+            per_joint = trapezoid(power, float(times[-1] - times[0]) / (n_samples - 1))
             peak_tau = timeloop.peak_abs(tau)
             peak_qd = timeloop.peak_abs(qd)
         else:

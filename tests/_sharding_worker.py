@@ -27,14 +27,15 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from baxter_jax import Evaluator, sharding  # the x64 switch above comes first
+from baxter_jax import Evaluator  # the x64 switch above comes first
 from baxter_jax.energy import Task
 from baxter_jax.problem import make_problem
 from baxter_jax.studies.optimization import optimize
+from baxter_jax.util import sharding
 
 N_ROWS = 50  # divisible by neither 3 nor 4 devices
 PER_DEVICE = 8  # rows per device per chunk: XLA:CPU's rounding depends on a chunk's row count
-TASK = Task(n_samples=21)
+TASK = Task(n_samples=41)  # 41: the smallest grid that resolves the nominal move (12 deg a step)
 
 
 def coefficients() -> tuple[np.ndarray, np.ndarray]:

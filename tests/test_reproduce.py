@@ -77,7 +77,7 @@ def mjx_301():
 
 
 def test_shipped_configs_load_and_reproduce_is_the_default():
-    files = sorted(EXPERIMENTS.glob("*.toml"))
+    files = sorted(f for f in EXPERIMENTS.glob("*.toml") if f.stem != "learn")  # learn's own
     assert {f.stem for f in files} >= {"reproduce", "paper", "strict", "new-task-8s"}
     loaded = {f.stem: ex.load(f) for f in files}
     assert loaded["reproduce"] == ex.Experiment()

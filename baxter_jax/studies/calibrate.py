@@ -38,7 +38,8 @@ def calibrate_spring_stiffness(
     ]
     traj0, traj1 = (ev.trajectory(B, C) for ev in evs)
     tau0, dtau = traj0["tau_Nm"], traj1["tau_Nm"] - traj0["tau_Nm"]
-    qd, dt = traj0["qd_rad_s"], evs[0]._dt
+    qd = traj0["qd_rad_s"]
+    dt = evs[0].task.t_final_s / (evs[0].task.n_samples - 1)
 
     def energy(k: float) -> float:
         power = np.abs((tau0 + k * dtau) * qd)
