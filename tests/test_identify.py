@@ -146,3 +146,26 @@ def test_synthetic_identification_recovers_known_parameters(torque):
 def test_cli_parser_has_identify():
     args = build_parser().parse_args(["identify", "--out", "x", "--families", "damping"])
     assert args.families == "damping" and callable(args.handler)
+
+
+def test_run_identification_writes_its_folder(tmp_path):
+    """The `identify` run end to end on a tiny budget: identified.json has every field of every
+    family, the section and the plot are written, and the folder is never reused."""
+    import json
+
+    out = tmp_path / "id"
+    run = identify.run_identification(
+        str(out), ("damping",), n_samples=N_T, n_starts=1, n_iterations=2, sobol_n=0
+    )
+    records = json.loads((out / "identified.json").read_text())
+    assert [r["family"] for r in records] == ["damping"] and run["identified"] == records
+    (rec,) = records
+    assert {"family", "parameters", "energies_J", "residuals", "distance", "plausible"} <= set(rec)
+    p = rec["parameters"]
+    assert len(p["mass_scale"]) == 7 and np.shape(p["com_offset_m"]) == (7, 3)
+    assert set(rec["energies_J"]) == {"nominal", "paper-ga", "paper-gs"}
+    assert all(np.isfinite(v) for v in rec["energies_J"].values())
+    assert (out / "section.md").read_text().startswith("#")
+    assert (out / "energy-shares.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="already holds"):
+        identify.run_identification(str(out), ("damping",), n_samples=N_T, sobol_n=0)

@@ -34,6 +34,7 @@ from baxter_jax.params import ArmParams
 from baxter_jax.physics import parametric
 from baxter_jax.physics.parametric import ModelParams
 from baxter_jax.sensitivity import sobol_analyze, sobol_design
+from baxter_jax.util.io import write_figure_atomic
 
 __all__ = [
     "BOUNDED_FAMILIES",
@@ -805,7 +806,8 @@ def run_identification(
 
     from baxter_jax.util.io import new_results_dir, write_json_atomic, write_text_atomic
 
-    folder = new_results_dir(out_dir)
+    claim = new_results_dir(out_dir)  # a new folder, claimed (and locked) before any work
+    folder = claim.path
     t0 = time.perf_counter()
     identified = identify(
         families, n_samples=n_samples, n_starts=n_starts, n_iterations=n_iterations, seed=seed
@@ -865,6 +867,7 @@ def run_identification(
             },
         },
     )
+    claim.release()
     return {"identified": records, "section": section, "dir": str(folder)}
 
 
@@ -897,6 +900,6 @@ def plot_shares(path, identified: Sequence[dict[str, Any]], ours: dict[str, Any]
     ax.legend(fontsize=7)
     ax.set_title("Per-joint energy of the nominal trajectory")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
     return path
