@@ -313,3 +313,35 @@ def test_gif_covers_the_run(tmp_path):
             durations.append(gif.info["duration"])
     assert gif.n_frames > 5  # identical frames may be merged, their durations added
     assert sum(durations) == pytest.approx(1e3 * (1.0 + sim_figures.GIF_FRAME_S), abs=1)
+
+
+@pytest.mark.parametrize("method", ["ga", "cmaes"])
+def test_optimize_tracked_minimizes_the_measured_energy(method):
+    """GA and CMA-ES driven through ask/tell by batched MJX rollouts (a short move): the best
+    point's float32 MJX objective equals its measured energy in the float64 C loop (1e-3:
+    float32 against float64 over the run)."""
+    task = Task(t_final_s=1.0, n_samples=101)
+    options = (
+        {"population_size": 8, "n_subpopulations": 1, "max_generations": 2}
+        if method == "ga"
+        else {"population_size": 6, "max_generations": 2}
+    )
+    best = simulation.optimize_tracked(
+        method, "paper", seed=0, options=options, task=task, dt=0.004, chunk_size=8
+    )
+    assert best["evaluations"] == (24 if method == "ga" else 12)
+    assert best["measured_energy_J"] == pytest.approx(best["objective_J"], rel=1e-3)
+    assert np.all(np.isfinite(best["B"])) and best["model_energy_J"] > 0
+
+
+def test_cli_optimize_objective_tracked(tmp_path, capsys):
+    """`optimize --objective tracked` through the CLI: one JSON object, best.json in a new folder."""
+    out = tmp_path / "tracked"
+    args = ["optimize", "--method", "cmaes", "--preset", "paper", "--objective", "tracked"]
+    args += ["--tf", "1", "--samples", "101", "--option", "population_size=6"]
+    args += ["--option", "max_generations=1", "--out", str(out), "--json"]
+    assert cli.main(args) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["evaluations"] == 6 and record["controller"] == "pd-gravity"
+    assert json.loads((out / "best.json").read_text())["B"] == record["B"]
+    assert cli.main([*args[:-3], "--resume", str(out)]) == EXIT_USAGE

@@ -13,10 +13,11 @@ from baxter_jax.cli.common import (
     key_value,
     model_option_defaults,
 )
+from baxter_jax.physics.control import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.problem import PRESETS
 from baxter_jax.studies.optimization import METHODS, optimize
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import dumps_strict, read_run
+from baxter_jax.util.io import dumps_strict, new_results_dir, read_run, write_json_atomic
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -69,6 +70,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--out", metavar="DIR", help="results folder (new)")
     parser.add_argument("--resume", metavar="DIR", help="continue the run stored in DIR")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument(
+        "--objective",
+        choices=("energy", "tracked"),
+        default="energy",
+        help="energy: the model's inverse-dynamics energy (default); tracked: the energy the "
+        "robot measures under its PD controller (batched MJX rollouts; ga or cmaes, no resume)",
+    )
+    parser.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default=DEFAULT_CONTROLLER,
+        help="the controller of --objective tracked (default pd-gravity)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     # None marks a model option not given, so a resume can tell it from the stored run's value
     parser.set_defaults(handler=run, **dict.fromkeys(_MODEL_KEYS))
@@ -134,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
     method = args.method
     preset = "paper" if args.preset is None else args.preset
     seed = 0 if args.seed is None else args.seed
+    if args.objective == "tracked":
+        return _run_tracked(args, method, preset, seed)
     if args.penalty_weight is not None and preset != "strict" and args.resume is None:
         print(
             f"note: --penalty-weight applies to the strict preset only; ignored on '{preset}'",
@@ -200,3 +216,37 @@ def run(args: argparse.Namespace) -> int:
     if best["out_dir"]:
         print(f"results in {best['out_dir']}")
     return status
+
+
+def _run_tracked(args: argparse.Namespace, method: str, preset: str, seed: int) -> int:
+    """`optimize --objective tracked`: the measured closed-loop energy, through ask/tell."""
+    from baxter_jax.energy import Task
+    from baxter_jax.studies.simulation import optimize_tracked
+
+    if args.resume is not None:
+        raise ValueError("--objective tracked runs are not checkpointed: --resume does not apply")
+    claim = new_results_dir(args.out) if args.out else None  # before any work
+    best = optimize_tracked(
+        method,
+        preset,
+        seed,
+        args.budget,
+        options=dict(args.option),
+        controller=args.controller,
+        task=Task(t_final_s=args.tf, n_samples=args.samples),
+    )
+    record = {**best, **run_info()}
+    if claim is not None:
+        write_json_atomic(claim.path / "best.json", record)
+        claim.release()
+    if args.json:
+        print(dumps_strict(record))
+        return 0
+    print(
+        f"{method} on preset '{preset}', tracked under {best['controller']}: objective "
+        f"{best['objective_J']:.6f} J; executed in C MuJoCo {best['measured_energy_J']:.6f} J "
+        f"(model {best['model_energy_J']:.6f} J), {best['evaluations']} rollouts"
+    )
+    print("B = " + ", ".join(f"{b:.6g}" for b in best["B"]))
+    print("C = " + ", ".join(f"{c:.6g}" for c in best["C"]))
+    return 0

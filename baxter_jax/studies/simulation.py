@@ -273,9 +273,97 @@ def fit_nominal(
     }
 
 
+@functools.cache
 def mjx_rollout(dtype=jnp.float32, **kwargs) -> control.MjxRollout:
-    """A batched MJX closed-loop evaluator with the device's MJX compiler options (see MjxRollout)."""
+    """A batched MJX closed-loop evaluator with the device's MJX compiler options (see MjxRollout).
+
+    Cached per setting (hashable keywords), so repeated uses share its compiled chunk."""
     return control.MjxRollout(dtype=dtype, compiler_options=cpu_compiler_options("mjx"), **kwargs)
+
+
+def optimize_tracked(
+    method: str = "cmaes",
+    preset: str = "strict",
+    seed: int = 0,
+    budget: int | None = None,
+    *,
+    options: Mapping[str, Any] | None = None,
+    controller: str = control.DEFAULT_CONTROLLER,
+    dt: float = params.SIM_TIMESTEP_S,
+    task: Task | None = None,
+    chunk_size: int = 256,
+    penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+) -> dict[str, Any]:
+    """Minimize what the robot spends under its controller: the closed-loop measured energy of
+    batched MJX rollouts, driven through the optimizers' ask/tell (GA or CMA-ES).
+
+    The objective of a candidate is its measured energy (J) over the run, plus the strict
+    penalty of its model report under ``preset='strict'`` (torque and velocity limits, arrival
+    within 0.5 deg; the relaxation phase of CMA-ES uses the measured energy alone). ``budget`` and
+    ``options`` as in :func:`~baxter_jax.studies.optimization.optimize`. Returns the best (B, C),
+    its objective, its measured energy in the C MuJoCo loop, its model energy and the counts.
+    """
+    from baxter_jax.energy import penalty
+    from baxter_jax.optim import cmaes, ga
+    from baxter_jax.problem import make_problem
+    from baxter_jax.studies.optimization import optimizer_config
+
+    modules = {"ga": ga, "cmaes": cmaes}
+    if method not in modules:
+        raise ValueError(f"the tracked objective runs with {tuple(modules)}, got {method!r}")
+    task = task or Task()
+    module, config = modules[method], optimizer_config(method, budget, dict(options or {}))
+    evaluator = Evaluator(task, dtype="float32")  # the model report of the strict penalty
+    problem = make_problem(preset, evaluator)  # the box and scaling; its fun is not called
+    rollout = mjx_rollout(
+        controller=controller,
+        start_deg=task.start_deg,
+        end_deg=task.end_deg,
+        t_final_s=task.t_final_s,
+        dt=dt,
+        chunk_size=chunk_size,
+    )
+
+    def measured(x: np.ndarray, penalized: bool) -> np.ndarray:
+        B, C = x[:, : params.N_JOINTS], x[:, params.N_JOINTS :]
+        value = rollout(B, C)["measured_energy_J"].astype(np.float64)
+        if penalized:
+            value = value + np.asarray(penalty(evaluator.evaluate(B, C), penalty_weight_J))
+        return value.astype(problem.dtype)  # the optimizer state's dtype
+
+    key = jax.random.PRNGKey(seed)
+    if method == "ga":
+        x0 = np.asarray(ga.initial_population(key, problem, config), np.float64)
+        state = ga.init(key, problem, config, values=measured(x0, problem.relaxation is None))
+        n_fev = x0.shape[0]
+    else:
+        state, n_fev = cmaes.init(key, problem, config), 0
+    for _ in range(config.max_generations):
+        if bool(module.metrics(state)["stopped"]):
+            break
+        target = module.objective(state, problem)
+        state, x = module.ask(state, problem, config)
+        x = np.asarray(x, np.float64)
+        state = module.tell(
+            state, x, measured(x, target is problem and preset == "strict"), problem, config
+        )
+        n_fev += x.shape[0]
+    best = module.result(state, problem, config)
+    B, C = best.x[: params.N_JOINTS], best.x[params.N_JOINTS :]
+    executed = simulate(B, C, controller=controller, dt=dt, task=task, with_object=False)
+    return {
+        "method": method,
+        "preset": preset,
+        "seed": int(seed),
+        "controller": controller,
+        "objective_J": float(best.fun),
+        "B": np.asarray(B).tolist(),
+        "C": np.asarray(C).tolist(),
+        "measured_energy_J": executed["measured_energy_J"],
+        "model_energy_J": executed["model_energy_J"],
+        "evaluations": int(n_fev),
+        "reason": best.reason,
+    }
 
 
 # ---- results files ------------------------------------------------------------------------------
