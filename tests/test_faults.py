@@ -330,6 +330,9 @@ def _tiny_experiment(**tables) -> ex.Experiment:
         "sensitivity": {"presets": []},
         "stepsize": {"presets": []},
         "export": {"rate_hz": 5.0},
+        # the simulation stage writes through the same atomic writer; rerunning it at every
+        # kill point would cost minutes (test_reproduce runs it end to end)
+        "simulation": {"run": False},
     }
     for key, value in tables.items():
         data[key] = {**data.get(key, {}), **value}
