@@ -4,6 +4,7 @@ inside the wheel, and no citation of documents users do not get."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -14,6 +15,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
+# The project's internal specification (its name spelled in parts, so this file does not cite it)
+# and the folder beside the checkout that holds it.
+INTERNAL_CITATION = re.compile(r"\b" + "S" + r"PEC(\.md)?\b|\.\./shared")
 
 
 def _lint(cwd: Path, pythonpath: Path | None = None) -> subprocess.CompletedProcess:
@@ -75,7 +79,7 @@ def test_nothing_cites_documents_users_do_not_get():
         if p.suffix not in (".py", ".md", ".toml") or p == Path(__file__):
             continue
         for i, line in enumerate(p.read_text().splitlines(), 1):
-            if "SPEC" in line.split() or "SPEC." in line or "SPEC §" in line or "../shared" in line:
+            if INTERNAL_CITATION.search(line):
                 bad.append(f"{p.relative_to(REPO)}:{i}")
     assert bad == []
 
