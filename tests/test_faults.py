@@ -527,12 +527,13 @@ def test_penalty_weight_on_paper_is_noted(capsys, tmp_path, monkeypatch):
 
 
 def test_model_write_check_runs_the_check(capsys, monkeypatch):
-    from baxter_jax.physics import model
+    from baxter_jax.physics import model, scene
 
-    monkeypatch.setattr(model, "write_asset", lambda: "written")
-    monkeypatch.setattr(model, "mjcf_xml", lambda: "<other/>")
+    for module, generator in ((model, "mjcf_xml"), (scene, "scene_xml")):  # both assets
+        monkeypatch.setattr(module, "write_asset", lambda m=module: f"written {m.__name__}")
+        monkeypatch.setattr(module, generator, lambda *_: "<other/>")
     code, out, _ = _cli(capsys, "model", "--write", "--check")
-    assert code == 1 and "written" in out and "DIFFERS" in out
+    assert code == 1 and "written" in out and out.count("DIFFERS") == 2
 
 
 def test_bench_needs_a_batch_size(capsys):

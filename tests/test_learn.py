@@ -188,7 +188,7 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     B, _ = policy(net, move)
     np.testing.assert_allclose(np.asarray(B), rows[0]["B"], rtol=1e-6)
     assert main(["learn", str(config), "--quick", "--out", str(out)]) == 2  # not overwritten
-    assert "already holds files" in capsys.readouterr().err
+    assert "already holds a run; continue it with --resume" in capsys.readouterr().err
 
 
 def test_config_validation_names_the_key(tmp_path):
