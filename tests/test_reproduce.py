@@ -256,3 +256,14 @@ def test_cli_errors(tmp_path, capsys, monkeypatch):
     assert "holds no run" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["reproduce", "--budget", "5"])
+
+
+def test_report_has_the_experiment_section(tiny_run):
+    """report.md carries the simulated experiment's section and links its figures."""
+    out, results = tiny_run
+    report = (out / "report.md").read_text()
+    assert "\n## The experiment in simulation" in report
+    section = report[report.index("## The experiment in simulation") :]
+    assert max(len(line) for line in section.splitlines()[:5]) > 20  # lines, not characters
+    for path in results["experiment"]["figures"].values():
+        assert f"](experiment/{path})" in report and (out / "experiment" / path).is_file()

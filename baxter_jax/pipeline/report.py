@@ -455,7 +455,7 @@ def _trajectories(results: dict[str, Any]) -> list[str]:
 def _experiment(results: dict[str, Any]) -> list[str]:
     """The simulated experiment's section (its numbers and causes) and its figures."""
     record = results["experiment"]
-    lines = [*report_section(record), ""]
+    lines = [*report_section(record).splitlines(), ""]
     for caption, path in record.get("figures", {}).items():
         target = f"{record['folder']}/{path}"
         lines += [
