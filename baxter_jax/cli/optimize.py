@@ -17,7 +17,12 @@ from baxter_jax.physics.control import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.problem import PRESETS
 from baxter_jax.studies.optimization import METHODS, optimize
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import dumps_strict, new_results_dir, read_run, write_json_atomic
+from baxter_jax.util.io import (
+    dumps_strict,
+    optional_new_results_dir,
+    read_run,
+    write_json_atomic,
+)
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -225,20 +230,19 @@ def _run_tracked(args: argparse.Namespace, method: str, preset: str, seed: int) 
 
     if args.resume is not None:
         raise ValueError("--objective tracked runs are not checkpointed: --resume does not apply")
-    claim = new_results_dir(args.out) if args.out else None  # before any work
-    best = optimize_tracked(
-        method,
-        preset,
-        seed,
-        args.budget,
-        options=dict(args.option),
-        controller=args.controller,
-        task=Task(t_final_s=args.tf, n_samples=args.samples),
-    )
-    record = {**best, **run_info()}
-    if claim is not None:
-        write_json_atomic(claim.path / "best.json", record)
-        claim.release()
+    with optional_new_results_dir(args.out or None) as claim:  # before any work
+        best = optimize_tracked(
+            method,
+            preset,
+            seed,
+            args.budget,
+            options=dict(args.option),
+            controller=args.controller,
+            task=Task(t_final_s=args.tf, n_samples=args.samples),
+        )
+        record = {**best, **run_info()}
+        if claim is not None:
+            write_json_atomic(claim.path / "best.json", record)
     if args.json:
         print(dumps_strict(record))
         return 0

@@ -18,7 +18,7 @@ from baxter_jax.studies.sensitivity import (
     write_outputs,
 )
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import dumps_strict, new_results_dir
+from baxter_jax.util.io import dumps_strict, optional_new_results_dir
 
 
 def _sample_count(text: str) -> int:
@@ -93,12 +93,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run `baxter-jax sensitivity` (after the CLI has set up JAX's device and precision)."""
-    claim = new_results_dir(args.out) if args.out else None  # refused before any work
-    try:
+    with optional_new_results_dir(args.out or None):  # refused before any work
         return _run(args)
-    finally:
-        if claim is not None:
-            claim.release()
 
 
 def _run(args: argparse.Namespace) -> int:

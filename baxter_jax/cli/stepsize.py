@@ -25,7 +25,7 @@ from baxter_jax.studies.stepsize import (
     write_outputs,
 )
 from baxter_jax.util.info import run_info
-from baxter_jax.util.io import dumps_strict, new_results_dir
+from baxter_jax.util.io import dumps_strict, optional_new_results_dir
 
 
 def _steps_arg(text: str) -> tuple[float, ...]:
@@ -90,12 +90,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)  # the study is defined in float64
-    claim = new_results_dir(args.out) if args.out else None  # refused before any work
-    try:
+    with optional_new_results_dir(args.out or None):  # refused before any work
         return _run(args)
-    finally:
-        if claim is not None:
-            claim.release()
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -15,6 +15,7 @@ process ends or the claim is released, so two processes never work in one folder
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import io
@@ -234,3 +235,10 @@ def claim_results_dir(
 def new_results_dir(path: str | os.PathLike[str]) -> ResultsDir:
     """Claim a new results folder (one that holds nothing yet) before any work is done."""
     return claim_results_dir(path)
+
+
+def optional_new_results_dir(
+    path: str | os.PathLike[str] | None,
+) -> contextlib.AbstractContextManager[ResultsDir | None]:
+    """:func:`new_results_dir` as a ``with`` block that releases the lock; nothing for None."""
+    return contextlib.nullcontext() if path is None else new_results_dir(path)
