@@ -10,7 +10,7 @@ from typing import Any
 from baxter_jax import params
 from baxter_jax.cli.common import add_device_options, positive_float, seven_floats
 from baxter_jax.physics import control
-from baxter_jax.util.io import mark_non_finite, new_results_dir, write_json_atomic
+from baxter_jax.util.io import mark_non_finite, optional_new_results_dir, write_json_atomic
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -103,6 +103,49 @@ def _coefficients(args: argparse.Namespace):
     return name, B, C, Task()
 
 
+def _write_folder(
+    out: Path, args: argparse.Namespace, label: str, task: Any, result: dict, rollout: Any
+) -> None:
+    """Figures (torques, power, optional snapshots and GIF) and result.json into the claimed folder."""
+    from baxter_jax.physics.scene import scene_model
+    from baxter_jax.pipeline import sim_figures
+    from baxter_jax.studies.simulation import simulate_rollout
+    from baxter_jax.util.info import run_info
+
+    figures = {"torques": "torques.png", "power": "power.png"}
+    runs = {label: rollout}
+    shadow = None
+    if label != "nominal":
+        shadow = simulate_rollout(
+            *params.COEFFICIENT_SETS["nominal"],
+            controller=args.controller,
+            dt=args.dt,
+            task=task,
+            clearance_m=args.clearance,
+            hold_hz=args.hold_hz,
+        )[1]
+        runs["nominal"] = shadow
+    result["torque_rms_difference_Nm"] = sim_figures.plot_torque_comparison(
+        rollout, out / figures["torques"]
+    )
+    sim_figures.plot_power_comparison(runs, out / figures["power"])
+    mj = scene_model(clearance_m=args.clearance)
+    if args.render:
+        figures["snapshots"] = "snapshots.png"
+        sim_figures.render_snapshots(
+            mj,
+            rollout,
+            shadow if shadow is not None else rollout,
+            out / figures["snapshots"],
+            labels=(label, "nominal"),
+        )
+    if args.video:
+        figures["video"] = "motion.gif"
+        sim_figures.write_gif(mj, rollout, shadow, out / figures["video"])
+    result["files"] = figures
+    write_json_atomic(out / "result.json", mark_non_finite({**result, **run_info()}))
+
+
 def run(args: argparse.Namespace) -> int:
     """`baxter-jax simulate`: run, measure, write the folder, print a summary or one JSON object."""
     from baxter_jax.studies.simulation import simulate_rollout
@@ -111,54 +154,19 @@ def run(args: argparse.Namespace) -> int:
     if (args.render or args.video) and args.out is None:
         raise ValueError("--render and --video write files: give a results folder with --out DIR")
     label, B, C, task = _coefficients(args)
-    claim = new_results_dir(args.out) if args.out is not None else None  # before any work
-    out = None if claim is None else claim.path
-    result, rollout = simulate_rollout(
-        B,
-        C,
-        controller=args.controller,
-        dt=args.dt,
-        task=task,
-        clearance_m=args.clearance,
-        hold_hz=args.hold_hz,
-    )
-    result = {"label": label, **result}
-    if out is not None:
-        from baxter_jax.physics.scene import scene_model
-        from baxter_jax.pipeline import sim_figures
-
-        figures = {"torques": "torques.png", "power": "power.png"}
-        runs = {label: rollout}
-        shadow = None
-        if label != "nominal":
-            shadow = simulate_rollout(
-                *params.COEFFICIENT_SETS["nominal"],
-                controller=args.controller,
-                dt=args.dt,
-                task=task,
-                clearance_m=args.clearance,
-                hold_hz=args.hold_hz,
-            )[1]
-            runs["nominal"] = shadow
-        result["torque_rms_difference_Nm"] = sim_figures.plot_torque_comparison(
-            rollout, out / figures["torques"]
+    with optional_new_results_dir(args.out) as claim:  # claimed before any work, released after
+        result, rollout = simulate_rollout(
+            B,
+            C,
+            controller=args.controller,
+            dt=args.dt,
+            task=task,
+            clearance_m=args.clearance,
+            hold_hz=args.hold_hz,
         )
-        sim_figures.plot_power_comparison(runs, out / figures["power"])
-        mj = scene_model(clearance_m=args.clearance)
-        if args.render:
-            figures["snapshots"] = "snapshots.png"
-            sim_figures.render_snapshots(
-                mj,
-                rollout,
-                shadow if shadow is not None else rollout,
-                out / figures["snapshots"],
-                labels=(label, "nominal"),
-            )
-        if args.video:
-            figures["video"] = "motion.gif"
-            sim_figures.write_gif(mj, rollout, shadow, out / figures["video"])
-        result["files"] = figures
-        write_json_atomic(out / "result.json", mark_non_finite({**result, **run_info()}))
+        result = {"label": label, **result}
+        if claim is not None:
+            _write_folder(claim.path, args, label, task, result, rollout)
     if args.json:
         print(json.dumps(mark_non_finite({**result, **run_info()}), allow_nan=False))
         return 0
@@ -182,6 +190,6 @@ def run(args: argparse.Namespace) -> int:
             f"target object: hit at {col['first_contact_s']:.3f} s, peak force "
             f"{col['peak_contact_force_N']:.2f} N, moved {1e3 * col['object_displacement_m']:.1f} mm"
         )
-    if out is not None:
-        print(f"results in {out}")
+    if args.out is not None:
+        print(f"results in {args.out}")
     return 0
