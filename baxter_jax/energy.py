@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -22,8 +23,9 @@ from jax import Array
 
 from baxter_jax import params
 from baxter_jax.params import ArmParams
-from baxter_jax.physics import timeloop, trajectory
+from baxter_jax.physics import pallas_kernel, rnea, timeloop, trajectory
 from baxter_jax.physics.dynamics import BACKENDS, TorqueFn, torque_fn
+from baxter_jax.physics.model import mj_model
 from baxter_jax.util import sharding
 
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
@@ -165,7 +167,8 @@ def trapezoid(y: Array, dt: float) -> Array:
 
 
 def default_time_block(backend: str = "rnea", n_samples: int = params.N_SAMPLES) -> int:
-    """Time samples per iteration of `report`'s time loop: 64 for rnea on a GPU, else all.
+    """Time samples per iteration of `report`'s time loop: 64 for rnea on a GPU, else all
+    ('rnea-pallas' runs its own loop, one sample at a time, inside the kernel).
 
     Measured (float32, 1e6 candidates, `benchmarks/time_loop.py`): on one H200 blocks of 16-64
     run 4.4x faster than one vectorized pass; on the 2-core CPU the vectorized pass is faster.
@@ -187,6 +190,8 @@ def default_chunk_size(backend: str = "rnea", gradient: bool = False, looped: bo
     """
     if jax.default_backend() == "cpu":
         return 32
+    if backend == "rnea-pallas":  # 29 numbers in, 35 out per candidate: nothing else is stored
+        return 1 << 20
     if looped and not gradient:
         return 131072  # the time loop keeps chunk x time_block points live, not chunk x T
     sizes = {"mjx": (4096, 1024), "rnea": (8192, 8192), "lagrange": (256, 64)}
@@ -216,6 +221,7 @@ def energy_report(
     energy_measure: str = "abs",
     time_block: int | None = None,
     precision: str = "highest",
+    kernel: Callable | None = None,
 ) -> EnergyReport:
     """Energy, per-joint energy, peaks, arrival errors and flags of S-curves (pure, traceable).
 
@@ -224,8 +230,11 @@ def energy_report(
     grid; default the study's move); torque: an inverse-dynamics function
     (:func:`~baxter_jax.physics.dynamics.torque_fn`); n_samples: uniform samples including both
     ends (static); time_block: samples per iteration of the time loop
-    (:mod:`baxter_jax.physics.timeloop`), None for one vectorized pass. Returns arrays of the
-    broadcast leading shape (...).
+    (:mod:`baxter_jax.physics.timeloop`), None for one vectorized pass; kernel: instead of the
+    time loop, a fused kernel ``(B, C, start, end, t_f) -> (integral of the power over the unit
+    grid, peak |tau|, peak |qd|)`` (:func:`~baxter_jax.physics.pallas_kernel.time_integrals`;
+    ``torque`` and ``time_block`` are then unused). Returns arrays of the broadcast leading
+    shape (...).
     """
     move = Task() if move is None else move
     B, C = jnp.asarray(B), jnp.asarray(C)
@@ -252,7 +261,11 @@ def energy_report(
         return measure(tau * qd), tau, qd
 
     with jax.default_matmul_precision(precision):
-        if time_block is None or time_block >= n_samples:
+        if kernel is not None:
+            t_f = jnp.asarray(t_final, dtype)
+            per_joint, peak_tau, peak_qd = kernel(B, C, start, end, t_f)
+            scale = t_f  # the kernel integrates over s = t / t_f
+        elif time_block is None or time_block >= n_samples:
             power, tau, qd = point(jnp.asarray(times, dtype))
             # a Python float: weakly typed, so a float32 report stays float32 under x64
             per_joint = trapezoid(power, float(times[-1] - times[0]) / (n_samples - 1))
@@ -323,7 +336,10 @@ def constrained_objective(
 class Evaluator:
     """Energy and constraints of S-curve trajectories for one model, task and numerics setting.
 
-    backend: 'rnea' (fused Newton-Euler on the MJCF model, the fast default), 'mjx' (MuJoCo MJX
+    backend: 'rnea' (fused Newton-Euler on the MJCF model, the fast default), 'rnea-pallas' (the
+    same model, the whole time loop of the report in one Pallas kernel with its own adjoint kernel,
+    :mod:`baxter_jax.physics.pallas_kernel`; one device, reverse mode only; in Pallas' interpreter
+    off the GPU), 'mjx' (MuJoCo MJX
     `qfrc_inverse`, the reference every backend is tested against) or 'lagrange'; dtype: 'float32' or 'float64' (needs jax_enable_x64);
     precision: matmul precision ('highest' by default: TF32 would make float32 wrong at 1e-2 on GPU);
     energy_measure: 'abs' (sum |tau qd|, the study's) or 'positive' (positive work only);
@@ -371,6 +387,11 @@ class Evaluator:
             )
         if grad_mode not in GRAD_MODES:
             raise ValueError(f"unknown grad_mode {grad_mode!r}; expected one of {GRAD_MODES}")
+        if backend == "rnea-pallas" and grad_mode != "reverse":
+            raise ValueError(
+                "backend 'rnea-pallas' differentiates in reverse mode only (its gradient is a "
+                f"custom_vjp kernel), got grad_mode={grad_mode!r}"
+            )
         sizes = (("chunk_size", chunk_size), ("grad_chunk_size", grad_chunk_size))
         blocks = (("time_block", time_block), ("grad_time_block", grad_time_block))
         for name, value in (*sizes, *blocks):
@@ -383,6 +404,11 @@ class Evaluator:
             if devices is not None or len(self.devices) > 1
             else None
         )
+        if backend == "rnea-pallas" and self.mesh is not None:
+            raise ValueError(
+                f"backend 'rnea-pallas' runs on one device, got {len(self.devices)}: pass "
+                "devices=[one device] or use backend 'rnea'"
+            )
         self.task = task or Task()
         self.arm = arm or ArmParams()
         self.backend = backend
@@ -398,6 +424,12 @@ class Evaluator:
         self.grad_chunk_size = int(grad_chunk_size or default_chunk_size(backend, gradient=True))
         self._jdtype = DTYPES[dtype]
         self._torque = torque_fn(backend, self.arm, self._jdtype)
+        self._kernel = None
+        if backend == "rnea-pallas":
+            config = pallas_kernel.KernelConfig(
+                rnea.chain_from_model(mj_model(self.arm)), n_t, energy_measure
+            )
+            self._kernel = functools.partial(pallas_kernel.time_integrals, config)
         self._t = jnp.asarray(self.task.times(), self._jdtype)
         self._start = jnp.asarray(self.task.start_deg, self._jdtype)
         self._end = jnp.asarray(self.task.end_deg, self._jdtype)
@@ -474,6 +506,7 @@ class Evaluator:
             energy_measure=self.energy_measure,
             time_block=None if block >= self.task.n_samples else block,
             precision=self.precision,
+            kernel=self._kernel,
         )
 
     def energy(

@@ -30,7 +30,9 @@ from baxter_jax.physics import rnea
 from baxter_jax.physics.model import mj_model
 
 TorqueFn = Callable[[Array, Array, Array], Array]
-BACKENDS = ("mjx", "rnea", "lagrange")
+# 'rnea-pallas' is the rnea model evaluated by the fused kernel (physics/pallas_kernel.py): its
+# torques are rnea's, its energy report is one Pallas kernel per block of candidates.
+BACKENDS = ("mjx", "rnea", "lagrange", "rnea-pallas")
 
 
 def _cast_floats(tree, dtype):
@@ -143,10 +145,10 @@ def rnea_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
 
 
 def torque_fn(backend: str, arm: ArmParams, dtype) -> TorqueFn:
-    """Inverse dynamics of the named backend ('mjx' or 'lagrange')."""
+    """Inverse dynamics of the named backend ('mjx', 'rnea', 'lagrange'; 'rnea-pallas' is rnea's)."""
     if backend == "mjx":
         return mjx_torque_fn(arm, dtype)
-    if backend == "rnea":
+    if backend in ("rnea", "rnea-pallas"):
         return rnea_torque_fn(arm, dtype)
     if backend == "lagrange":
         return lagrange_torque_fn(arm, dtype)

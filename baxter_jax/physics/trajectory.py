@@ -21,19 +21,14 @@ def _safe_pow(t: Array, e: Array) -> Array:
     return jnp.where(positive, jnp.exp(e * jnp.log(t_safe)), at_zero)
 
 
-def joint_states(
-    B: Array, C: Array, t: Array, start_deg: Array, end_deg: Array
-) -> tuple[Array, Array, Array]:
-    """Joint angle, velocity and acceleration of the S-curves at times t.
+def s_curve(B: Array, C: Array, t: Array, start_deg: Array, end_deg: Array) -> tuple[Array, ...]:
+    """Angle (rad), velocity (rad/s) and acceleration (rad/s^2) of one S-curve, elementwise.
 
-    B, C: (..., 7); t: (T,) or (..., T) in s; start_deg, end_deg: (7,) or (..., 7) in degrees;
-    the leading shapes broadcast. Returns q (rad), qd (rad/s), qdd (rad/s^2), each (..., T, 7).
+    Every argument broadcasts with every other (one joint's coefficients and move, times in s),
+    so the same arithmetic serves the batched grid of :func:`joint_states` and the per-candidate
+    vectors of the fused kernel (:mod:`baxter_jax.physics.pallas_kernel`).
     """
-    B = B[..., None, :]
-    C = C[..., None, :]
-    t = jnp.asarray(t)[..., :, None]
-    start_deg = jnp.asarray(start_deg)[..., None, :]
-    A = (jnp.asarray(end_deg)[..., None, :] - start_deg) * DEG
+    A = (end_deg - start_deg) * DEG
     t_cm2 = _safe_pow(t, C - 2.0)  # t^(C-2); t^(C-1) and t^C follow by multiplying by t
     u = B * t_cm2 * t * t
     du = B * C * t_cm2 * t
@@ -44,6 +39,23 @@ def joint_states(
     qd = A * sech2 * du
     qdd = A * sech2 * (ddu - 2.0 * th * du * du)
     return q, qd, qdd
+
+
+def joint_states(
+    B: Array, C: Array, t: Array, start_deg: Array, end_deg: Array
+) -> tuple[Array, Array, Array]:
+    """Joint angle, velocity and acceleration of the S-curves at times t.
+
+    B, C: (..., 7); t: (T,) or (..., T) in s; start_deg, end_deg: (7,) or (..., 7) in degrees;
+    the leading shapes broadcast. Returns q (rad), qd (rad/s), qdd (rad/s^2), each (..., T, 7).
+    """
+    return s_curve(
+        B[..., None, :],
+        C[..., None, :],
+        jnp.asarray(t)[..., :, None],
+        jnp.asarray(start_deg)[..., None, :],
+        jnp.asarray(end_deg)[..., None, :],
+    )
 
 
 def arrival_error_deg(
