@@ -267,31 +267,25 @@ def gpu(args) -> None:
     save()
     record["c_mujoco_loop"] = c_mujoco_baseline(2 if args.smoke else 20)
     save()
-    big = [10**3, 10**4, 10**5, 10**6, 10**7]
+    big = [10**6, 10**7, 10**3, 10**4, 10**5]  # the targets' sizes first: device time is short
     if args.smoke:  # a check of this script on the CPU: tiny sizes, interpreted kernel
         big = [8, 16]
-    record["throughput"] = throughput(
-        [
-            ("rnea-pallas", "energy", big),
-            ("rnea-pallas", "value_and_grad", big),
-        ]
+    record["throughput"] = throughput([("rnea-pallas", "energy", big)])
+    save()
+    record["throughput"] += throughput([("rnea-pallas", "value_and_grad", big)])
+    save()
+    record["throughput"] += throughput(
+        [("rnea", "energy", big[:1] + big[-1:]), ("rnea", "value_and_grad", big[-1:])]
     )
     save()
-    configs = [(128, 4), (256, 4), (64, 2), (256, 8), (128, 2)]
-    grads = [(128, 4), (64, 2), (256, 8)]
+    configs, grads = [(256, 4), (64, 2), (256, 8)], [(64, 2)]
     if args.quick or args.smoke:
-        configs, grads = configs[:2], grads[:1]
+        configs = configs[:1]
     plan = [(b, w, False) for b, w in configs] + [(b, w, True) for b, w in grads]
     n_fwd, n_bwd = (16, 16) if args.smoke else (1 << 20, 1 << 18)
     record["sweep"] = sweep(plan, n_fwd=n_fwd, n_bwd=n_bwd)
     save()
-    record["throughput"] += throughput(
-        [
-            ("rnea", "energy", big[:-1]),
-            ("rnea", "value_and_grad", big[1:3]),
-            ("mjx", "energy", big[:1]),
-        ]
-    )
+    record["throughput"] += throughput([("mjx", "energy", big[2:3])])
     save()
     print(f"wrote {path}")
 

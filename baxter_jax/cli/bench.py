@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from baxter_jax.cli.common import add_device_options, int_at_least
+from baxter_jax.physics.dynamics import BACKENDS
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -22,7 +23,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         default="",
         help="comma-separated candidate counts for value+gradient rows (default none)",
     )
-    bench.add_argument("--backends", default="rnea,mjx", help="comma-separated: rnea,mjx,lagrange")
+    bench.add_argument(
+        "--backends", default="rnea,mjx", help=f"comma-separated, some of {','.join(BACKENDS)}"
+    )
     bench.add_argument("--grad-mode", choices=("reverse", "forward"), default="reverse")
     bench.add_argument("--chunk-size", type=int_at_least(1), help="candidates per energy chunk")
     bench.add_argument(
@@ -56,9 +59,9 @@ def run(args: argparse.Namespace) -> int:
     from baxter_jax.studies.bench import run_benchmark
 
     backends = [b.strip() for b in args.backends.split(",")]
-    unknown = sorted(set(backends) - {"mjx", "rnea", "lagrange"})
+    unknown = sorted(set(backends) - set(BACKENDS))
     if unknown:
-        raise ValueError(f"unknown backend(s) {unknown}; expected some of rnea, mjx, lagrange")
+        raise ValueError(f"unknown backend(s) {unknown}; expected some of {', '.join(BACKENDS)}")
     run_benchmark(
         batches=_counts(args.batches, "--batches", required=True),
         grad_batches=_counts(args.grad_batches, "--grad-batches", required=False),

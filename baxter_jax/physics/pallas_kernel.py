@@ -214,26 +214,31 @@ def _run(
     warps: int,
     interpret: bool,
 ) -> list[Array]:
-    """pallas_call over column blocks of (rows, N) inputs; N is padded to a multiple of block."""
+    """pallas_call over blocks of candidates of (rows, N) inputs; N is padded to whole blocks.
+
+    Each input goes in as (programs, rows, block), one contiguous tile per program, so the
+    kernel's addressing (and its Triton code) does not depend on N: only the grid does.
+    """
     n = inputs[0].shape[1]
     if interpret:  # no power-of-2 blocks needed, and no padding work for small test batches
         block = min(block, n)
     pad = -n % block
     if pad:  # repeat the last candidate: every lane stays finite
         inputs = [jnp.pad(a, ((0, 0), (0, pad)), mode="edge") for a in inputs]
-    cols = n + pad
-    spec = lambda rows: pl.BlockSpec((rows, block), lambda i: (0, i))
+    programs = (n + pad) // block
+    tiles = [a.reshape(a.shape[0], programs, block).transpose(1, 0, 2) for a in inputs]
+    spec = lambda rows: pl.BlockSpec((None, rows, block), lambda i: (i, 0, 0))
     outs = pl.pallas_call(
         kernel,
-        out_shape=[jax.ShapeDtypeStruct((rows, cols), dt) for rows, dt in out_rows],
-        grid=(cols // block,),
+        out_shape=[jax.ShapeDtypeStruct((programs, rows, block), dt) for rows, dt in out_rows],
+        grid=(programs,),
         in_specs=[spec(a.shape[0]) for a in inputs],
         out_specs=[spec(rows) for rows, _ in out_rows],
         interpret=interpret,
         compiler_params=None if interpret else _compiler_params(warps),
         name=name,
-    )(*inputs)
-    return [o[:, :n] for o in outs]
+    )(*tiles)
+    return [o.transpose(1, 0, 2).reshape(o.shape[1], -1)[:, :n] for o in outs]
 
 
 # ---- batching: any leading shape, and vmap, folded into one axis of candidates ------------------
