@@ -215,9 +215,9 @@ def sweep(configs, n_fwd: int, n_bwd: int) -> list[dict]:
     return rows
 
 
-def throughput(plan) -> list[dict]:
+def throughput(plan, save=None) -> list[dict]:
     """End to end through Evaluator (as `baxter-jax bench` times it), per backend and batch."""
-    rows = []
+    rows: list[dict] = []
     for backend, kind, sizes in plan:
         ev = Evaluator(backend=backend)
         fn = ev.evaluate if kind == "energy" else ev.energy_and_grad
@@ -239,6 +239,8 @@ def throughput(plan) -> list[dict]:
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
+            if save is not None:
+                save(rows)
     return rows
 
 
@@ -263,8 +265,20 @@ def gpu(args) -> None:
 
     ref = json.loads(pathlib.Path(args.reference).read_text())
     record["reference"] = {k: ref[k] for k in ("date_utc", "command", "versions", "device")}
-    record["accuracy"] = accuracy(ref, ["rnea-pallas", "rnea"])
+    record["accuracy"] = accuracy(ref, ["rnea-pallas"] if args.lean else ["rnea-pallas", "rnea"])
     save()
+    if args.lean:  # the targets' rows and the same run's XLA baseline, nothing else
+        record["throughput"] = throughput(
+            [
+                ("rnea-pallas", "energy", [10**6, 10**7]),
+                ("rnea-pallas", "value_and_grad", [10**6]),
+                ("rnea", "energy", [10**6]),
+                ("rnea", "value_and_grad", [10**5]),
+            ],
+            save=lambda rows: (record.update(throughput=rows), save()),
+        )
+        print(f"wrote {path}")
+        return
     record["c_mujoco_loop"] = c_mujoco_baseline(2 if args.smoke else 20)
     save()
     big = [10**6, 10**7, 10**3, 10**4, 10**5]  # the targets' sizes first: device time is short
@@ -303,6 +317,7 @@ def main() -> None:
     g.add_argument("--reference", required=True)
     g.add_argument("--out", required=True)
     g.add_argument("--quick", action="store_true", help="fewer kernel settings in the sweep")
+    g.add_argument("--lean", action="store_true", help="accuracy and the targets' rows only")
     g.add_argument("--smoke", action="store_true", help="tiny sizes: check the script on a CPU")
     g.set_defaults(fn=gpu)
     p = sub.add_parser("profile")
