@@ -44,7 +44,7 @@ def test_report_equals_the_xla_path_and_carries_nan(rng, evaluators):
     B, C = _with_corners(rng, 4)
     B[1, 3] = np.nan  # the pure function reports NaN for it; the others stay exact
     a = jax.jit(kernel.report)(jnp.asarray(B), jnp.asarray(C))
-    b = xla.report(jnp.asarray(B), jnp.asarray(C))
+    b = jax.jit(xla.report)(jnp.asarray(B), jnp.asarray(C))
     ok = np.arange(len(B)) != 1
     for field in a._fields:
         x, ref = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
@@ -76,7 +76,8 @@ def test_gradient_equals_the_xla_path(rng, evaluators):
     value, got = jax.jit(jax.value_and_grad(loss(kernel), argnums=(0, 1, 2)))(*args)
     value_ref, ref = jax.jit(jax.value_and_grad(loss(xla), argnums=(0, 1, 2)))(*args)
     assert rel_err(value, value_ref) < 1e-10
-    penalized = np.asarray(xla.objective(*args)) > np.asarray(xla.energy(*args)) + 1e-9
+    objective, energy = jax.jit(lambda *a: (xla.objective(*a), xla.energy(*a)))(*args)
+    penalized = np.asarray(objective) > np.asarray(energy) + 1e-9
     assert penalized.any() and (~penalized).any()  # both kinds of candidate are checked
     for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
         for row in range(n):  # each candidate on its own scale
