@@ -265,20 +265,25 @@ def gpu(args) -> None:
 
     ref = json.loads(pathlib.Path(args.reference).read_text())
     record["reference"] = {k: ref[k] for k in ("date_utc", "command", "versions", "device")}
-    record["accuracy"] = accuracy(ref, ["rnea-pallas"] if args.lean else ["rnea-pallas", "rnea"])
-    save()
-    if args.lean:  # the targets' rows and the same run's XLA baseline, nothing else
+    if args.lean:  # the targets' rows first, then accuracy and the same run's XLA baseline
         record["throughput"] = throughput(
-            [
-                ("rnea-pallas", "energy", [10**6, 10**7]),
-                ("rnea-pallas", "value_and_grad", [10**6]),
-                ("rnea", "energy", [10**6]),
-                ("rnea", "value_and_grad", [10**5]),
-            ],
+            [("rnea-pallas", "energy", [10**6]), ("rnea-pallas", "value_and_grad", [10**6])],
             save=lambda rows: (record.update(throughput=rows), save()),
         )
+        record["accuracy"] = accuracy(ref, ["rnea-pallas"])
+        save()
+        record["throughput"] += throughput(
+            [
+                ("rnea-pallas", "energy", [10**7]),
+                ("rnea", "energy", [10**6]),
+                ("rnea", "value_and_grad", [10**5]),
+            ]
+        )
+        save()
         print(f"wrote {path}")
         return
+    record["accuracy"] = accuracy(ref, ["rnea-pallas", "rnea"])
+    save()
     record["c_mujoco_loop"] = c_mujoco_baseline(2 if args.smoke else 20)
     save()
     big = [10**6, 10**7, 10**3, 10**4, 10**5]  # the targets' sizes first: device time is short

@@ -19,6 +19,9 @@ from baxter_jax.physics import pallas_kernel, rnea
 from baxter_jax.physics.model import mj_model
 
 TASK = Task(n_samples=21)  # few samples: the interpreter's cost is compilation, not the loop
+# The cost of these tests is XLA:CPU compiling the interpreted kernels; LLVM's optimizations are
+# not needed to check their arithmetic (about a third less compile time).
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +46,7 @@ def test_report_equals_the_xla_path_and_carries_nan(rng, evaluators):
     kernel, xla = evaluators
     B, C = _with_corners(rng, 4)
     B[1, 3] = np.nan  # the pure function reports NaN for it; the others stay exact
-    a = jax.jit(kernel.report)(jnp.asarray(B), jnp.asarray(C))
+    a = jax.jit(kernel.report, compiler_options=FAST_COMPILE)(jnp.asarray(B), jnp.asarray(C))
     b = jax.jit(xla.report)(jnp.asarray(B), jnp.asarray(C))
     ok = np.arange(len(B)) != 1
     for field in a._fields:
@@ -73,8 +76,11 @@ def test_gradient_equals_the_xla_path(rng, evaluators):
         return lambda b, c, m: jnp.sum(jax.vmap(one)(b, c, m) ** 2)
 
     args = (jnp.asarray(B), jnp.asarray(C), move)
-    value, got = jax.jit(jax.value_and_grad(loss(kernel), argnums=(0, 1, 2)))(*args)
-    value_ref, ref = jax.jit(jax.value_and_grad(loss(xla), argnums=(0, 1, 2)))(*args)
+    fit = lambda fn: jax.jit(
+        jax.value_and_grad(fn, argnums=(0, 1, 2)), compiler_options=FAST_COMPILE
+    )
+    value, got = fit(loss(kernel))(*args)
+    value_ref, ref = fit(loss(xla))(*args)
     assert rel_err(value, value_ref) < 1e-10
     objective, energy = jax.jit(lambda *a: (xla.objective(*a), xla.energy(*a)))(*args)
     penalized = np.asarray(objective) > np.asarray(energy) + 1e-9

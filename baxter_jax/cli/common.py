@@ -99,7 +99,8 @@ def add_model_options(parser: argparse.ArgumentParser) -> None:
         choices=BACKENDS,
         default="rnea",
         help="inverse dynamics: the fused Newton-Euler 'rnea' (fast, default), MuJoCo MJX "
-        "(the reference) or the study's Lagrangian route",
+        "(the reference), the study's Lagrangian route, or 'rnea-pallas' (rnea's report as one "
+        "GPU kernel)",
     )
     parser.add_argument(
         "--tf",
