@@ -58,6 +58,7 @@ def test_report_equals_the_xla_path_and_carries_nan(rng, evaluators):
     assert not np.asarray(a.feasible)[1]
 
 
+@pytest.mark.slow  # about 60 s of CPU: XLA compiles the interpreted adjoint and the XLA gradient
 def test_gradient_equals_the_xla_path(rng, evaluators):
     """The strict objective's value and gradient in B, C and a traced move (start, end, t_f),
     written as the optimizers write it: a vmap over single candidates."""
