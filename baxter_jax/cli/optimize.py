@@ -15,7 +15,7 @@ from baxter_jax.cli.common import (
 )
 from baxter_jax.physics.control import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.problem import PRESETS
-from baxter_jax.studies.optimization import METHODS, optimize
+from baxter_jax.studies.optimization import DEFAULT_BLOCK_STEPS, METHODS, optimize
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import (
     dumps_strict,
@@ -72,6 +72,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "without changing the run; finish it later with --resume",
     )
     parser.add_argument("--checkpoint-every", type=int, default=10, metavar="K")
+    parser.add_argument(
+        "--block-steps",
+        type=int,
+        default=DEFAULT_BLOCK_STEPS,
+        metavar="K",
+        help="steps per dispatch to the device (default %(default)s; a block also ends at each "
+        "checkpoint); the results do not depend on it",
+    )
     parser.add_argument("--out", metavar="DIR", help="results folder (new)")
     parser.add_argument("--resume", metavar="DIR", help="continue the run stored in DIR")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -175,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
             out_dir=args.out,
             resume_dir=args.resume,
             checkpoint_every=args.checkpoint_every,
+            block_steps=args.block_steps,
             progress=not args.no_progress,
         )
     except KeyboardInterrupt:

@@ -473,6 +473,14 @@ class Optimizer(Protocol):
     def metrics(self, state: Any) -> dict[str, jax.Array]: ...
 
 
+_INT32_MAX = 2**31 - 1
+
+
+def _host_records(buffers: Mapping[str, np.ndarray], n: int) -> list[dict[str, Any]]:
+    """The first ``n`` entries of a block's metric buffers as per-step host records."""
+    return [host_metrics({k: v[i] for k, v in buffers.items()}) for i in range(n)]
+
+
 def host_metrics(m: Mapping[str, jax.Array]) -> dict[str, Any]:
     """The history fields of ``metrics(state)`` as host scalars (float, int, bool)."""
     return {
@@ -528,6 +536,7 @@ class Method:
     result: Callable[..., Result]
     metrics: Callable[[Any], dict[str, jax.Array]]
     make: Callable[..., Bound]
+    run_block: Callable[..., tuple[Any, list[dict[str, Any]]]] | None = None
     ask: Callable[..., tuple[Any, jax.Array]] | None = None
     tell: Callable[..., Any] | None = None
     objective: Callable[[Any, BoxProblem], BoxProblem] | None = None
@@ -604,6 +613,66 @@ def build(
         static, hyper = hyperparameters(problem, config)
         return fused(state, hyper, problem=problem, config=static)
 
+    @problem_jit(static_argnames=("problem", "config", "block_steps"))
+    def block_jit(
+        state: Any,
+        hyper: Any,
+        limit: jax.Array,
+        max_evaluations: jax.Array,
+        problem: BoxProblem,
+        config: Any,
+        block_steps: int,
+    ) -> tuple[Any, jax.Array, dict[str, jax.Array]]:
+        # Up to `limit` (<= block_steps) steps in one program; after each, the step's metrics go
+        # into (block_steps,) buffers; the loop ends after the step that stops the optimizer or
+        # reaches `max_evaluations` (n_fev + n_gev), so the state is the one of that step.
+        first = metrics(state)
+        buffers = {k: jnp.zeros((block_steps,), jnp.result_type(v)) for k, v in first.items()}
+
+        def body(carry: tuple[Any, ...]) -> tuple[Any, ...]:
+            i, s, _, buf = carry
+            s = unless_stopped(s, lambda s: staged(advance, s, hyper, problem, config))
+            m = metrics(s)
+            buf = {k: buf[k].at[i].set(m[k]) for k in buf}
+            done = m["stopped"] | (m["n_fev"] + m["n_gev"] >= max_evaluations)
+            return i + 1, s, done, buf
+
+        n, state, _, buffers = jax.lax.while_loop(
+            lambda c: (c[0] < limit) & ~c[2], body, (jnp.int32(0), state, jnp.bool_(False), buffers)
+        )
+        return state, n, buffers
+
+    def run_block(
+        state: Any,
+        problem: BoxProblem,
+        config: Any = None,
+        *,
+        limit: int,
+        block_steps: int,
+        max_evaluations: int | None = None,
+    ) -> tuple[Any, list[dict[str, Any]]]:
+        """Up to ``limit`` steps in one dispatch (one compiled program per ``block_steps``).
+
+        Returns the state and one host record (best_f, mean_f, n_fev, n_gev, stopped) per step
+        done: fewer than ``limit`` when the optimizer stopped or n_fev + n_gev reached
+        ``max_evaluations``. The states are bitwise those of ``limit`` calls of ``step``.
+        """
+        if not 1 <= limit <= block_steps:
+            raise ValueError(f"limit must be in [1, block_steps={block_steps}], got {limit}")
+        static, hyper = hyperparameters(problem, config)
+        cap = _INT32_MAX if max_evaluations is None else min(int(max_evaluations), _INT32_MAX)
+        state, n, buffers = block_jit(
+            state,
+            hyper,
+            jnp.int32(limit),
+            jnp.int32(cap),
+            problem=problem,
+            config=static,
+            block_steps=block_steps,
+        )
+        n, buffers = jax.device_get((n, buffers))  # the block's one device-to-host transfer
+        return state, _host_records(buffers, int(n))
+
     jitted_metrics = jax.jit(metrics)
 
     def make(problem: BoxProblem, config: Any = None) -> Bound:
@@ -611,7 +680,7 @@ def build(
         config = config_type() if config is None else config
         return Bound(name, problem, config, init, step, result, jitted_metrics)
 
-    functions = {"step": step, "make": make}
+    functions = {"step": step, "make": make, "run_block": run_block}
     if ask is not None:
         functions.update(_ask_tell(ask, tell, hyperparameters, staged, unless_stopped, two_stage))
     return Method(
@@ -765,6 +834,35 @@ def load_state(path: str | os.PathLike[str], like_state: T) -> T:
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like_state), out)
 
 
+def _block_runner(
+    opt: Optimizer, problem: BoxProblem, config: Any, block_steps: int, cap: int | None
+) -> Callable[[Any, int], tuple[Any, list[dict[str, Any]]]]:
+    """``advance(state, limit) -> (state, records)``: the optimizer's ``run_block`` (made by
+    :func:`build`), or one ``step`` per dispatch for an optimizer without it."""
+    run_block = getattr(opt, "run_block", None)
+    if run_block is not None:
+
+        def advance_block(state: Any, limit: int) -> tuple[Any, list[dict[str, Any]]]:
+            return run_block(
+                state, problem, config, limit=limit, block_steps=block_steps, max_evaluations=cap
+            )
+
+        return advance_block
+
+    def advance(state: Any, limit: int) -> tuple[Any, list[dict[str, Any]]]:
+        records = []
+        for _ in range(limit):
+            state = opt.step(state, problem, config)
+            records.append(host_metrics(opt.metrics(state)))
+            if records[-1]["stopped"] or (
+                cap is not None and records[-1]["n_fev"] + records[-1]["n_gev"] >= cap
+            ):
+                break
+        return state, records
+
+    return advance
+
+
 @dataclasses.dataclass(frozen=True)
 class RunOutput:
     """What :func:`run` returns.
@@ -774,7 +872,7 @@ class RunOutput:
         state: the final state (a pytree).
         history: per step arrays ``step``, ``best_f``, ``mean_f``, ``n_fev``, ``n_gev``,
             ``wall_s`` (seconds since the run, or the first of its resumed parts, began).
-        stop: "optimizer" (own criterion), "max_steps" or "callback".
+        stop: "optimizer" (own criterion), "max_steps", "max_evaluations" or "callback".
     """
 
     result: Result
@@ -851,6 +949,8 @@ def run(
     checkpoint_every: int = 0,
     checkpoint_extra: Callable[[], dict[str, Any]] | None = None,
     on_checkpoint: Callable[[dict[str, list]], None] | None = None,
+    block_steps: int = 1,
+    max_evaluations: int | None = None,
 ) -> RunOutput:
     """Drive an :class:`Optimizer` for up to ``max_steps`` steps.
 
@@ -861,6 +961,8 @@ def run(
         config: the module's ``Config``; ``None`` uses its defaults.
         max_steps: total number of steps, counting steps done before a resume.
         callback: ``callback(step, state, record)`` after each step; returning ``True`` stops.
+            With ``block_steps > 1`` it is called for each step of a block once the block is
+            done, with the state at the block's end (the records are per step).
         checkpoint_dir: if given, the state and history are saved there every
             ``checkpoint_every`` steps and at the end, and a run finds its checkpoint there and
             resumes from it. A resumed run gives bit-identical states to an uninterrupted run.
@@ -868,6 +970,15 @@ def run(
         checkpoint_extra: ``() -> dict`` of JSON data saved in each checkpoint (its ``extra``,
             read back by :func:`read_checkpoint`), e.g. the caller's wall time so far.
         on_checkpoint: called with the history after each checkpoint is saved.
+        block_steps: steps per dispatch: up to this many steps run in one compiled program
+            (a ``while_loop`` that ends on the optimizer's own stop or on ``max_evaluations``),
+            with one device-to-host transfer of the block's metrics. Blocks end at checkpoint
+            steps and at ``max_steps``, so checkpoints, histories and states are bitwise those
+            of one step per dispatch (``block_steps=1``); ``wall_s`` is the time at the end of
+            each step's block. A callback that stops the run inside a block has the block
+            redone up to its step (the run is deterministic).
+        max_evaluations: stop after the first step at which n_fev + n_gev reaches this
+            (checked on the device, inside a block); None: no cap.
 
     A checkpoint is the single file ``checkpoint.npz`` (state, identity, step and history), so
     a kill at any point leaves a consistent one; a corrupt one is refused with its name.
@@ -877,6 +988,9 @@ def run(
     """
     check_range("max_steps", max_steps, 0, None, integer=True)
     check_range("checkpoint_every", checkpoint_every, 0, None, integer=True)
+    check_range("block_steps", block_steps, 1, None, integer=True)
+    if max_evaluations is not None:
+        check_range("max_evaluations", max_evaluations, 1, None, integer=True)
     config = opt.Config() if config is None else config
     state = opt.init(key, problem, config)
     history: dict[str, list[float]] = {k: [] for k in _HISTORY_FIELDS}
@@ -915,28 +1029,40 @@ def run(
         if on_checkpoint is not None:
             on_checkpoint(history)
 
+    advance = _block_runner(opt, problem, config, block_steps, max_evaluations)
+    cap = math.inf if max_evaluations is None else max_evaluations
     t0 = time.perf_counter()
     stop = "max_steps"
     step = start
     if start > 0 and host_metrics(opt.metrics(state))["stopped"]:
         stop = "optimizer"
     else:
-        while step < max_steps:
-            state = opt.step(state, problem, config)
-            step += 1
-            record = host_metrics(opt.metrics(state))
-            stopped = record.pop("stopped")
-            record = {"step": step, **record, "wall_s": wall0 + time.perf_counter() - t0}
-            for k in _HISTORY_FIELDS:
-                history[k].append(record[k])
-            if checkpoint_every and step % checkpoint_every == 0:
-                save(step)
-            if callback is not None and callback(step, state, record):
-                stop = "callback"
-                break
-            if stopped:
-                stop = "optimizer"
-                break
+        while step < max_steps and stop == "max_steps":
+            limit = min(block_steps, max_steps - step)
+            if checkpoint_every:  # a block ends at each checkpoint step
+                limit = min(limit, checkpoint_every - step % checkpoint_every)
+            block_start = state
+            state, records = advance(state, limit)
+            wall = wall0 + time.perf_counter() - t0
+            for j, metrics in enumerate(records):
+                step += 1
+                stopped = metrics.pop("stopped")
+                record = {"step": step, **metrics, "wall_s": wall}
+                for k in _HISTORY_FIELDS:
+                    history[k].append(record[k])
+                if checkpoint_every and step % checkpoint_every == 0:
+                    save(step)  # only ever a block's last step
+                if callback is not None and callback(step, state, record):
+                    stop = "callback"
+                    if j + 1 < len(records):  # redo the block up to this step
+                        state, _ = advance(block_start, j + 1)
+                    break
+                if stopped:
+                    stop = "optimizer"
+                    break
+                if record["n_fev"] + record["n_gev"] >= cap:
+                    stop = "max_evaluations"
+                    break
     save(step)
     hist = {
         k: np.asarray(v, dtype=np.int64 if k in ("step", "n_fev", "n_gev") else np.float64)

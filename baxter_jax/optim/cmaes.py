@@ -83,6 +83,7 @@ __all__ = [
     "name",
     "objective",
     "result",
+    "run_block",
     "step",
     "tell",
 ]
@@ -582,4 +583,4 @@ _METHOD = build(
 )
 name = _METHOD.name
 step, ask, tell, objective = _METHOD.step, _METHOD.ask, _METHOD.tell, _METHOD.objective
-metrics, make = _METHOD.metrics, _METHOD.make
+metrics, make, run_block = _METHOD.metrics, _METHOD.make, _METHOD.run_block

@@ -98,6 +98,7 @@ __all__ = [
     "metrics",
     "name",
     "result",
+    "run_block",
     "step",
 ]
 
@@ -773,3 +774,4 @@ _METHOD = build(
 )
 name = _METHOD.name
 step, metrics, make = _METHOD.step, _METHOD.metrics, _METHOD.make
+run_block = _METHOD.run_block

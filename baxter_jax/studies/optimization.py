@@ -72,7 +72,7 @@ from baxter_jax.util.info import run_info
 from baxter_jax.util.io import claim_results_dir, read_run, write_json_atomic, write_text_atomic
 from baxter_jax.util.progress import ProgressBar
 
-__all__ = ["DEFAULT_OPTIONS", "METHODS", "optimize", "optimizer_config"]
+__all__ = ["DEFAULT_BLOCK_STEPS", "DEFAULT_OPTIONS", "METHODS", "optimize", "optimizer_config"]
 
 METHODS = {"ga": ga, "cmaes": cmaes, "multistart": multistart}
 # Runner defaults on top of each module's Config defaults (the GA's are the study's settings).
@@ -103,6 +103,11 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
     },
 }
 CHECKPOINT = "checkpoint"
+# Steps per dispatch (base.run's block_steps): one compiled while_loop runs up to this many
+# generations (or multistart blocks) and sends their metrics back at once; a block also ends
+# at every checkpoint. On a GPU a generation of the study is far shorter than a dispatch and
+# its device-to-host sync; on the CPU the block costs nothing extra.
+DEFAULT_BLOCK_STEPS = 50
 HISTORY_COLUMNS = (
     "step",
     "best_energy_J",
@@ -230,6 +235,7 @@ def optimize(
     out_dir: str | os.PathLike[str] | None = None,
     resume_dir: str | os.PathLike[str] | None = None,
     checkpoint_every: int = 10,
+    block_steps: int = DEFAULT_BLOCK_STEPS,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run one optimization of the energy problem; returns the ``best.json`` record.
@@ -253,7 +259,9 @@ def optimize(
         resume_dir: a folder written by an earlier, interrupted (or finished) run with the same
             configuration: continue it there.
         checkpoint_every: save the optimizer state every this many steps (0: only at the end).
-        progress: show the progress bar on stderr.
+        block_steps: steps per dispatch to the device (:func:`baxter_jax.optim.run`; a block
+            also ends at each checkpoint); the results do not depend on it.
+        progress: show the progress bar on stderr (updated at the end of each block).
 
     Returns:
         dict with best_energy_J, B, C, evaluations, gradient_evaluations, wall_s,
@@ -273,6 +281,7 @@ def optimize(
     if max_steps is not None:
         _check_int("max_steps", max_steps, 1)
     _check_int("checkpoint_every", checkpoint_every, 0)
+    _check_int("block_steps", block_steps, 1)
     options = dict(options or {})
     formulation = (
         Formulation(preset)
@@ -334,6 +343,7 @@ def optimize(
             max_steps,
             resume_dir is not None,
             checkpoint_every,
+            block_steps,
             progress,
             t_start,
         )
@@ -371,6 +381,7 @@ def _optimize_in(
     max_steps: int | None,
     resuming: bool,
     checkpoint_every: int,
+    block_steps: int,
     progress: bool,
     t_start: float,
 ) -> dict[str, Any]:
@@ -419,6 +430,8 @@ def _optimize_in(
         checkpoint_dir=ckpt,
         checkpoint_every=checkpoint_every,
         checkpoint_extra=wall_so_far,
+        block_steps=block_steps,
+        max_evaluations=budget,
         on_checkpoint=None
         if out_dir is None
         else lambda history: _write_history(os.path.join(out_dir, "history.csv"), history),
@@ -428,7 +441,7 @@ def _optimize_in(
     result = out.result
     n_eval = result.n_fev + result.n_gev
     history = {k: np.asarray(v).tolist() for k, v in out.history.items()}
-    stop = "budget" if out.stop == "callback" or n_eval >= cap else out.stop
+    stop = "budget" if out.stop in ("callback", "max_evaluations") or n_eval >= cap else out.stop
     complete = stop in ("optimizer", "budget") or len(history["step"]) >= total
 
     # The report: an independent host-side evaluation of the best point and the references.
