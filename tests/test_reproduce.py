@@ -134,6 +134,9 @@ def test_every_stage_ran_and_the_folder_is_complete(tiny_run, tiny):
     out, results = tiny_run
     assert list(results["stages"]) == list(reproduce.STAGES)
     assert all(s["status"] == "done" for s in results["stages"].values())
+    # each stage's XLA compilations counted (a fresh run's optimizers compile their programs)
+    assert all(s["compilations"] >= 0 and s["compile_s"] >= 0 for s in results["stages"].values())
+    assert results["stages"]["optimize"]["compilations"] > 0
     assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(results))
     assert ex.load(out / "config.toml") == tiny
     prov = results["provenance"]

@@ -17,8 +17,9 @@ results folder and can be interrupted and resumed (``--resume DIR``) without los
 7. ``report``: ``report.md``, study vs ours, every number read from ``results.json``.
 
 ``results.json`` holds the effective config, the provenance (versions, device, command), the
-wall time of every stage and every number; it is rewritten after each finished unit of work, and
-a resumed run skips what it records as done. ``config.toml`` is the effective config
+wall time of every stage, its XLA compilations and their time (``compilations``, ``compile_s``,
+persistent-cache ``cache_hits``, :mod:`baxter_jax.util.compilation`) and every number; it is
+rewritten after each finished unit of work, and a resumed run skips what it records as done. ``config.toml`` is the effective config
 (``baxter-jax run DIR/config.toml`` repeats the run).
 """
 
@@ -44,6 +45,7 @@ from baxter_jax.studies.common import (
     evaluator_for,
     feasible,
 )
+from baxter_jax.util.compilation import count_compilations
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import (
     claim_results_dir,
@@ -594,15 +596,18 @@ def _run_stages(
             continue
         run.log(f"[{i + 1}/{len(todo)}] {stage}")
         t0 = time.perf_counter()
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings(record=True) as caught, count_compilations() as compiled:
             warnings.simplefilter("always")
             STAGE_FUNCTIONS[stage](run)
         notes = _stage_notes(caught)
         for note in notes:
             run.log(f"  note: {note}")
+        wall_s = time.perf_counter() - t0
+        run.log(f"  {stage}: {wall_s:.1f} s, {compiled.summary()}")
         results["stages"][stage] = {
             "status": "done",
-            "wall_s": state.get("wall_s", 0.0) + time.perf_counter() - t0,
+            "wall_s": state.get("wall_s", 0.0) + wall_s,
+            **_add_counts(state, compiled.as_dict()),
             **({"notes": notes} if notes else {}),
         }
         results["total_wall_s"] = sum(s["wall_s"] for s in results["stages"].values())
@@ -612,6 +617,11 @@ def _run_stages(
         f"(all parts: {results['total_wall_s']:.1f} s); report: {out / 'report.md'}"
     )
     return results
+
+
+def _add_counts(state: dict[str, Any], counts: dict[str, Any]) -> dict[str, Any]:
+    """A stage's compile counts and times, added to those of its earlier parts (a resume)."""
+    return {k: type(v)(state.get(k, 0)) + v for k, v in counts.items()}
 
 
 def _stage_notes(caught: list[warnings.WarningMessage]) -> list[str]:

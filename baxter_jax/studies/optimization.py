@@ -103,11 +103,8 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
     },
 }
 CHECKPOINT = "checkpoint"
-# Steps per dispatch (base.run's block_steps): one compiled while_loop runs up to this many
-# generations (or multistart blocks) and sends their metrics back at once; a block also ends
-# at every checkpoint. On a GPU a generation of the study is far shorter than a dispatch and
-# its device-to-host sync; on the CPU the block costs nothing extra.
-DEFAULT_BLOCK_STEPS = 50
+# Steps per dispatch of every run (see base.DEFAULT_BLOCK_STEPS); --block-steps changes it.
+DEFAULT_BLOCK_STEPS = base.DEFAULT_BLOCK_STEPS
 HISTORY_COLUMNS = (
     "step",
     "best_energy_J",

@@ -118,7 +118,12 @@ def _setting(
     config = dataclasses.replace(config, gradient=gradient, fd_step=step)
     t0 = time.perf_counter()
     out = base.run(
-        multistart, jax.random.PRNGKey(seed), problem, config, max_steps=_max_steps(config)
+        multistart,
+        jax.random.PRNGKey(seed),
+        problem,
+        config,
+        max_steps=_max_steps(config),
+        block_steps=base.DEFAULT_BLOCK_STEPS,
     )
     jax.block_until_ready(out.state)
     wall_s = time.perf_counter() - t0
@@ -161,17 +166,20 @@ def _max_steps(config: Any) -> int:
 
 
 def _warm_up(problem: Any, config: Any, seed: int) -> float:
-    """Compile both gradient modes' init and step (fd_step is traced: one compile serves all h)."""
+    """Compile both gradient modes' init and block of steps, the programs that :func:`_setting`
+    runs (fd_step is traced: one compile serves all h)."""
     import jax
 
-    from baxter_jax.optim import multistart
+    from baxter_jax.optim import base, multistart
 
     t0 = time.perf_counter()
     for gradient, h in (("exact", None), ("forward", 1e-6)):
         c = dataclasses.replace(config, gradient=gradient, fd_step=h)
-        state = multistart.init(jax.random.PRNGKey(seed), problem, c)
-        state = multistart.step(state, problem, c)
-        jax.block_until_ready(multistart.metrics(state))
+        out = base.run(
+            multistart, jax.random.PRNGKey(seed), problem, c, max_steps=1,
+            block_steps=base.DEFAULT_BLOCK_STEPS,
+        )  # fmt: skip
+        jax.block_until_ready(out.state)
     return time.perf_counter() - t0
 
 
