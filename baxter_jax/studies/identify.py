@@ -13,7 +13,11 @@ differentiable function of them:
   indices over the ranges of :data:`RANGES`;
 - :func:`identify`: per family of parameters, the valid parameter set closest to ours (the
   distance of :func:`distance`) that reproduces the three energies, with optax from a multistart;
-- :func:`identification_section`: the report section (Markdown lines).
+- :func:`headline_in_model`: the study's headline results (Table 5 savings, optima, the
+  coefficients' sensitivity ranking) re-run in a model, for the models of :func:`headline_models`;
+- :func:`identification_study` (in memory), :func:`write_identification` (a folder) and
+  :func:`identification_section` (the report section, Markdown lines), used by
+  `baxter-jax identify` and by the `identify` stage of `baxter-jax reproduce`.
 """
 
 from __future__ import annotations
@@ -45,13 +49,20 @@ __all__ = [
     "Identified",
     "distance",
     "family_mask",
+    "headline_in_model",
+    "headline_models",
     "identification_section",
+    "identification_study",
     "identify",
     "local_sensitivity",
+    "ours_summary",
     "parameter_names",
     "plausibility",
+    "run_identification",
     "sobol_sensitivity",
     "study_results",
+    "study_section",
+    "write_identification",
 ]
 
 SETS = ("nominal", "paper-ga", "paper-gs")
@@ -623,7 +634,8 @@ def identification_section(
 
     identified: the ``identified.json`` records (:meth:`Identified.to_dict`); ours:
     :func:`ours_summary`; sensitivity: optional ``{"local": local_sensitivity(...),
-    "sobol": sobol_sensitivity(...)}``; headline: optional :func:`headline_in_model` result.
+    "sobol": sobol_sensitivity(...)}``; headline: optional ``{model name:
+    headline_in_model(...)}`` (the models of :func:`headline_models`).
     """
     lines = [
         "## Which model explains the study's numbers",
@@ -703,11 +715,9 @@ def sensitivity_ranking(sensitivity: dict[str, Any], result: str, top: int = 5) 
     sob = sensitivity["sobol"]["results"][result]
     local = sensitivity["local"]
     k = list(local["names"]).index(result)
+    effect = np.asarray(local["effect_over_range"])
     order = np.argsort(sob["total"])[::-1][:top]
-    return [
-        (sob["names"][i], sob["total"][i], sob["first_order"][i], local["effect_over_range"][k, i])
-        for i in order
-    ]
+    return [(sob["names"][i], sob["total"][i], sob["first_order"][i], effect[k, i]) for i in order]
 
 
 def _sensitivity_lines(sensitivity: dict[str, Any]) -> list[str]:
@@ -741,15 +751,31 @@ def headline_in_model(
     method: str = "cmaes",
     dtype: str = "float64",
     n_samples: int = params.N_SAMPLES,
+    sobol_n: int = 64,
+    sobol_preset: str = "paper",
+    n_bootstrap: int = 20,
 ) -> dict[str, Any]:
-    """The study's headline results re-run in a model: optima with the project's optimizer at a
-    modest budget, their energies and savings vs the model's own nominal, and the best optimum's
-    coefficients. Also the Table 5 sets' energies in that model."""
+    """The study's headline results re-run in a model (the same ``ArmParams`` every command uses).
+
+    Returns ``table5_J``: E at the nominal and the Table 5 sets and their savings in that model;
+    ``runs``: per preset and seed, the optimum of the project's optimizer (``method`` at
+    ``budget`` evaluations), its saving vs the model's own nominal and its coefficients;
+    ``sensitivity`` (``sobol_n`` > 0): the Sobol' total-index ranking of the 14 coefficients on
+    ``sobol_preset``'s box and the study's claims (S0/S1 lead, B over C) checked on it.
+    """
     from baxter_jax.energy import Evaluator
     from baxter_jax.studies.optimization import optimize
+    from baxter_jax.studies.sensitivity import run_sensitivity
 
     arm = parametric.arm_params(model)
     ev = Evaluator(Task(n_samples=n_samples), arm, dtype=dtype)
+    ev64 = ev if dtype == "float64" else Evaluator(Task(n_samples=n_samples), arm, dtype="float64")
+    B, C = _coefficients(jnp.float64)
+    e = np.asarray(ev64.energy(B, C), np.float64)
+    table5 = {
+        "energy_J": dict(zip(SETS, map(float, e))),
+        "saving_percent": {s: float(100 * (e[0] - e[k]) / e[0]) for k, s in enumerate(SETS) if k},
+    }
     runs = []
     for preset in presets:
         for seed in seeds:
@@ -767,108 +793,253 @@ def headline_in_model(
                     "evaluations": best["evaluations"],
                 }
             )
-    return {"runs": runs, "budget": budget, "method": method}
+    out: dict[str, Any] = {
+        "table5": table5,
+        "runs": runs,
+        "budget": budget,
+        "method": method,
+        "dtype": dtype,
+    }
+    if sobol_n > 0:
+        result, rec = run_sensitivity(
+            "energy", "sobol", sobol_n, preset=sobol_preset, n_bootstrap=n_bootstrap, evaluator=ev
+        )
+        out["sensitivity"] = {
+            "preset": sobol_preset,
+            "n_base": sobol_n,
+            "names": list(result.names),
+            "total": np.asarray(result.total).tolist(),
+            "first_order": np.asarray(result.first_order).tolist(),
+            "ranking_total": rec["rankings"]["total"],
+            "claims_total": rec["claims"]["total"],
+        }
+    return out
+
+
+def headline_models(identified: Sequence[Identified | dict[str, Any]]) -> dict[str, ModelParams]:
+    """The models whose headline results the report shows: ours, the closest fit (smallest sum of
+    |energy residuals|; the closest plausible family if one is plausible) and the closest fit
+    inside the plausible ranges (when it is another family)."""
+    recs = [r.to_dict() if isinstance(r, Identified) else r for r in identified]
+    err = lambda r: sum(abs(v) for v in r["residuals"].values())
+    out = {"ours": ModelParams.default()}
+    if not recs:
+        return out
+    best = min([r for r in recs if r["plausible"]] or recs, key=err)
+    out[best["family"]] = ModelParams.from_dict(best["parameters"])
+    ranged = [r for r in recs if r["plausibility"]["valid"] and r["plausibility"]["within_ranges"]]
+    if ranged:
+        closest_in = min(ranged, key=err)
+        out[closest_in["family"]] = ModelParams.from_dict(closest_in["parameters"])
+    return out
 
 
 def _headline_lines(headline: dict[str, Any]) -> list[str]:
+    """The headline results per model (``{name: headline_in_model(...)}``) as Markdown."""
+    first = next(iter(headline.values()))
     lines = [
-        "### The study's optimization re-run in the identified model",
+        "### The study's headline results re-run in the identified models",
         "",
-        f"{headline['method']} at a budget of {headline['budget']} evaluations:",
+        (
+            f"Per model: the Table 5 sets' energies and savings against the model's own nominal, "
+            f"the optimum of {first['method']} at {first['budget']} evaluations "
+            f"({first['dtype']}), and the Sobol' total-index ranking of the 14 coefficients "
+            "(the study: S0 and S1 lead, B over C)."
+        ),
         "",
-        "| preset | seed | optimum (J) | saving vs nominal | strict-feasible |",
-        "|---|---|---|---|---|",
+        (
+            "| model | E nominal (J) | E Table 5 GS (J) | saving Table 5 GS | preset | optimum (J) | "
+            "saving of the optimum | strict-feasible |"
+        ),
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for r in headline["runs"]:
-        saving = r["saving_percent"]
-        saving = "-" if saving is None else f"{saving:.2f} %"
-        lines.append(
-            f"| {r['preset']} | {r['seed']} | {r['best_energy_J']:.4f} | {saving} | "
-            f"{'yes' if r['feasible_strict'] else 'no'} |"
+    for name, h in headline.items():
+        t = h["table5"]
+        head = (
+            f"| {name} | {t['energy_J']['nominal']:.4f} | {t['energy_J']['paper-gs']:.4f} | "
+            f"{t['saving_percent']['paper-gs']:.2f} %"
         )
+        for r in h["runs"]:
+            saving = r["saving_percent"]
+            saving = "-" if saving is None else f"{saving:.2f} %"
+            lines.append(
+                f"{head} | {r['preset']} (seed {r['seed']}) | {r['best_energy_J']:.4f} | "
+                f"{saving} | {'yes' if r['feasible_strict'] else 'no'} |"
+            )
+            head = "|  |  |  | "
+        if not h["runs"]:
+            lines.append(f"{head} | - | - | - | - |")
+    with_sens = {n: h["sensitivity"] for n, h in headline.items() if "sensitivity" in h}
+    if with_sens:
+        s0 = next(iter(with_sens.values()))
+        lines += [
+            "",
+            (
+                f"Sobol' total indices of E over the {s0['preset']} box "
+                f"({s0['n_base']} base rows), the five leading coefficients:"
+            ),
+            "",
+            "| model | ranking (S_T) | B share | S0, S1 lead | rank of B1 / B2 |",
+            "|---|---|---|---|---|",
+        ]
+        for name, s in with_sens.items():
+            total = dict(zip(s["names"], s["total"]))
+            top = ", ".join(f"{v} {total[v]:.3f}" for v in s["ranking_total"][:5])
+            c = s["claims_total"]
+            lines.append(
+                f"| {name} | {top} | {100 * c['b_share']:.1f} % | "
+                f"{'yes' if c['b1_b2_dominate'] else 'no'} | {c['rank_of_b1']} / {c['rank_of_b2']} |"
+            )
     return lines
 
 
-def run_identification(
-    out_dir: str,
+def identification_study(
     families: Sequence[str] = tuple(FAMILIES),
     *,
     n_samples: int = params.N_SAMPLES,
     n_starts: int = 8,
     n_iterations: int = 60,
     seed: int = 0,
+    weights: Weights = Weights(),
     sobol_n: int = 256,
     headline_budget: int = 0,
+    headline_presets: Sequence[str] = ("paper-t5",),
+    headline_sobol_n: int = 64,
+    log=None,
 ) -> dict[str, Any]:
-    """The `baxter-jax identify` run: identified.json, sensitivity.json, section.md and plots in
-    a new folder ``out_dir``. Returns the records, the section lines and the folder."""
+    """The whole identification, in memory: the families, our model's row, the sensitivity of the
+    study's results to the model (``sobol_n`` > 0) and the headline results re-run in the models of
+    :func:`headline_models` (``headline_budget`` > 0). Returns JSON-ready data with the wall time
+    of every part; :func:`write_identification` writes it, :func:`identification_section` shows it.
+    """
     import time
 
-    from baxter_jax.util.io import new_results_dir, write_json_atomic, write_text_atomic
-
-    claim = new_results_dir(out_dir)  # a new folder, claimed (and locked) before any work
-    folder = claim.path
+    log = log or (lambda text: None)
+    timings: dict[str, float] = {}
     t0 = time.perf_counter()
     identified = identify(
-        families, n_samples=n_samples, n_starts=n_starts, n_iterations=n_iterations, seed=seed
+        families,
+        n_samples=n_samples,
+        n_starts=n_starts,
+        n_iterations=n_iterations,
+        seed=seed,
+        weights=weights,
     )
     records = [r.to_dict() for r in identified]
-    write_json_atomic(folder / "identified.json", records)
-    timings = {"identify_s": time.perf_counter() - t0}
+    timings["identify_s"] = time.perf_counter() - t0
+    log(f"identify: {len(records)} families in {timings['identify_s']:.1f} s")
     ours = ours_summary(n_samples)
     sensitivity = None
     if sobol_n > 0:
         t1 = time.perf_counter()
+        local = local_sensitivity(n_samples)
         sensitivity = {
-            "local": local_sensitivity(n_samples),
+            "ranges": RANGES,
+            "local": {
+                k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in local.items()
+            },
             "sobol": sobol_sensitivity(sobol_n, seed, n_samples),
         }
         timings["sensitivity_s"] = time.perf_counter() - t1
-        write_json_atomic(
-            folder / "sensitivity.json",
-            {
-                "ranges": RANGES,
-                "local": {
-                    k: (v.tolist() if isinstance(v, np.ndarray) else v)
-                    for k, v in sensitivity["local"].items()
-                },
-                "sobol": sensitivity["sobol"],
-            },
-        )
+        log(f"identify: sensitivity to the model in {timings['sensitivity_s']:.1f} s")
     headline = None
     if headline_budget > 0:
-        fitted = [r for r in identified if r.plausible] or identified
-        chosen = min(fitted, key=lambda r: sum(abs(v) for v in r.residuals.values()))
         t2 = time.perf_counter()
-        headline = headline_in_model(chosen.model, budget=headline_budget, n_samples=n_samples)
-        headline["family"] = chosen.family
+        headline = {
+            name: headline_in_model(
+                model,
+                budget=headline_budget,
+                presets=headline_presets,
+                seeds=(seed,),
+                n_samples=n_samples,
+                sobol_n=headline_sobol_n,
+            )
+            for name, model in headline_models(records).items()
+        }
         timings["headline_s"] = time.perf_counter() - t2
-        write_json_atomic(folder / "headline.json", headline)
-    section = identification_section(records, ours, sensitivity=sensitivity, headline=headline)
-    write_text_atomic(folder / "section.md", "\n".join(section) + "\n")
-    plot_shares(folder / "energy-shares.png", records, ours)
-    write_json_atomic(
-        folder / "run.json",
-        {
+        log(
+            f"identify: headline results in {len(headline)} models in {timings['headline_s']:.1f} s"
+        )
+    return {
+        "identified": records,
+        "ours": {
+            "energies_J": ours["energies_J"],
+            "residuals": ours["residuals"],
+            "share": np.asarray(ours["share"]).tolist(),
+            "saving_percent": ours["saving_percent"],
+            "projected_gradient_norm_J": ours["projected_gradient_norm_J"],
+            "dE_dB_nominal": np.asarray(ours["dE_dB_nominal"]).tolist(),
+        },
+        "sensitivity": sensitivity,
+        "headline": headline,
+        "config": {
             "families": list(families),
             "n_samples": n_samples,
             "n_starts": n_starts,
             "n_iterations": n_iterations,
             "seed": seed,
+            "weights": dataclasses.asdict(weights),
             "sobol_n": sobol_n,
             "headline_budget": headline_budget,
-            "timings_s": timings,
-            "ours": {
-                "energies_J": ours["energies_J"],
-                "share": np.asarray(ours["share"]).tolist(),
-                "saving_percent": ours["saving_percent"],
-                "projected_gradient_norm_J": ours["projected_gradient_norm_J"],
-                "dE_dB_nominal": np.asarray(ours["dE_dB_nominal"]).tolist(),
-            },
+            "headline_presets": list(headline_presets),
+            "headline_sobol_n": headline_sobol_n,
         },
+        "timings_s": timings,
+    }
+
+
+def study_section(study: dict[str, Any]) -> list[str]:
+    """:func:`identification_section` of an :func:`identification_study` result."""
+    return identification_section(
+        study["identified"],
+        study["ours"],
+        sensitivity=study["sensitivity"],
+        headline=study["headline"],
     )
-    claim.release()
-    return {"identified": records, "section": section, "dir": str(folder)}
+
+
+def write_identification(folder, study: dict[str, Any], info: dict[str, Any]) -> dict[str, str]:
+    """Write an :func:`identification_study` into an (already claimed) folder: identified.json,
+    sensitivity.json, headline.json, section.md, energy-shares.png and run.json (the config,
+    timings and ``info``: versions, device, command). Returns the files written."""
+    from pathlib import Path
+
+    from baxter_jax.util.io import write_json_atomic, write_text_atomic
+
+    folder = Path(folder)
+    files = {"identified": "identified.json", "section": "section.md", "plot": "energy-shares.png"}
+    write_json_atomic(folder / "identified.json", study["identified"])
+    if study["sensitivity"] is not None:
+        write_json_atomic(folder / "sensitivity.json", study["sensitivity"])
+        files["sensitivity"] = "sensitivity.json"
+    if study["headline"] is not None:
+        write_json_atomic(folder / "headline.json", study["headline"])
+        files["headline"] = "headline.json"
+    write_text_atomic(folder / "section.md", "\n".join(study_section(study)) + "\n")
+    plot_shares(folder / "energy-shares.png", study["identified"], study["ours"])
+    write_json_atomic(
+        folder / "run.json",
+        {**study["config"], "timings_s": study["timings_s"], "ours": study["ours"], **info},
+    )
+    files["run"] = "run.json"
+    return files
+
+
+def run_identification(out_dir: str, families: Sequence[str] = tuple(FAMILIES), **kwargs) -> dict:
+    """The `baxter-jax identify` run: :func:`identification_study` (``kwargs``) written by
+    :func:`write_identification` into a new folder ``out_dir``, claimed before any work.
+    Returns the records, the section lines and the folder."""
+    from baxter_jax.util.info import run_info
+    from baxter_jax.util.io import new_results_dir
+
+    with new_results_dir(out_dir) as claim:
+        study = identification_study(families, **kwargs)
+        write_identification(claim.path, study, run_info())
+    return {
+        "identified": study["identified"],
+        "section": study_section(study),
+        "dir": str(claim.path),
+    }
 
 
 def plot_shares(path, identified: Sequence[dict[str, Any]], ours: dict[str, Any]):
