@@ -333,6 +333,7 @@ def _tiny_experiment(**tables) -> ex.Experiment:
         # the simulation stage writes through the same atomic writer; rerunning it at every
         # kill point would cost minutes (test_reproduce runs it end to end)
         "simulation": {"run": False},
+        "identify": {"run": False},  # minutes of compilation; test_reproduce runs it
     }
     for key, value in tables.items():
         data[key] = {**data.get(key, {}), **value}

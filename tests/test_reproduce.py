@@ -54,6 +54,15 @@ TINY = {
         "options": {"n_sobol": 4, "n_uniform": 0},
     },
     "simulation": {"controllers": ["pd-gravity"], "dt_s": 0.004, "clearances_m": [0.0, 0.05]},
+    # one solve per family (one compilation serves both), the sensitivity to the model on 4 base
+    # rows, the headline results with the [optimize.cmaes] budget above and 4 Sobol' rows
+    "identify": {
+        "families": ["damping", "all-in-ranges"],
+        "n_starts": 1,
+        "n_iterations": 2,
+        "sobol_n": 4,
+        "headline_sobol_n": 4,
+    },
 }
 
 
@@ -107,6 +116,10 @@ def test_shipped_configs_load_and_reproduce_is_the_default():
         ({"export": {"rate_hz": -1}}, "export.rate_hz"),
         ({"name": "my run"}, "config: name"),
         ({"sensitivity": []}, "expected a table [sensitivity]"),
+        ({"identify": {"families": ["friction"]}}, "identify.families: unknown ['friction']"),
+        ({"identify": {"n_starts": 0}}, "identify.n_starts: must be >= 1"),
+        ({"identify": {"sobol_n": 1}}, "identify.sobol_n: needs 0 (skip) or at least 2"),
+        ({"identify": {"headline_presets": []}}, "identify.headline_presets: needs at least one"),
     ],
 )
 def test_bad_configs_are_rejected_with_the_key_named(change, message):
@@ -226,8 +239,10 @@ def test_interrupted_run_resumes_to_the_same_numbers(tiny_run, tiny, tmp_path, m
     other = dataclasses.replace(tiny, optimize=dataclasses.replace(tiny.optimize, seeds=(0, 1)))
     with pytest.raises(ValueError, match=r"optimize.seeds: stored \[0\], now \[0, 1\]"):
         reproduce.run_experiment(other, out, resume=True, progress=False)
-    resumed = reproduce.run_experiment(tiny, out, resume=True, progress=False)
-    assert len(resumed["parts"]) == 2
+    # the identify stage has not started, so its table may change: off here (it costs a minute)
+    no_identify = dataclasses.replace(tiny, identify=dataclasses.replace(tiny.identify, run=False))
+    resumed = reproduce.run_experiment(no_identify, out, resume=True, progress=False)
+    assert len(resumed["parts"]) == 2 and "identify" not in resumed["stages"]
     assert resumed["stages"]["optimize"] == partial["stages"]["optimize"]
     for key, run in full["optimize_runs"].items():
         assert resumed["optimize_runs"][key]["B"] == run["B"]
@@ -267,3 +282,82 @@ def test_report_has_the_experiment_section(tiny_run):
     assert max(len(line) for line in section.splitlines()[:5]) > 20  # lines, not characters
     for path in results["experiment"]["figures"].values():
         assert f"](experiment/{path})" in report and (out / "experiment" / path).is_file()
+
+
+def _energies_c_mujoco(parameters: dict, B, C, n_samples: int) -> float:
+    """E of one S-curve in the model of ``parameters``, independently of the JAX code: the
+    study's S-curves in numpy, C MuJoCo mj_inverse on the MJCF built with the same parameters,
+    the trapezoidal rule of sum |tau qd| on the same uniform grid."""
+    import mujoco
+
+    from baxter_jax import mj_model
+    from baxter_jax.physics import parametric
+    from baxter_jax.physics.parametric import ModelParams
+
+    model = mj_model(parametric.arm_params(ModelParams.from_dict(parameters)))
+    data = mujoco.MjData(model)
+    B, C = np.asarray(B)[None], np.asarray(C)[None]
+    t = np.linspace(0.0, params.T_FINAL_S, n_samples)[:, None]
+    q0 = np.deg2rad(params.START_DEG)
+    A = np.deg2rad(params.END_DEG) - q0
+    u, du = B * t**C, B * C * t ** (C - 1)
+    ddu = B * C * (C - 1) * t ** (C - 2)
+    th = np.tanh(u)
+    q, qd, qdd = q0 + A * th, A * (1 - th**2) * du, A * (1 - th**2) * (ddu - 2 * th * du**2)
+    power = np.empty_like(q)
+    for i in range(n_samples):
+        data.qpos[:], data.qvel[:], data.qacc[:] = q[i], qd[i], qdd[i]
+        mujoco.mj_inverse(model, data)
+        power[i] = np.abs(data.qfrc_inverse * qd[i])
+    dt = params.T_FINAL_S / (n_samples - 1)
+    return float(np.sum(dt * (power[1:] + power[:-1]) / 2))
+
+
+def test_identify_section_matches_c_mujoco_with_the_identified_parameters(tiny_run):
+    """The identify stage on a tiny budget: every family's energies (and so its residuals), the
+    headline models' Table 5 energies and optima, recomputed through C MuJoCo with the
+    identified parameters, and the report's table shows them."""
+    from baxter_jax.studies import identify
+
+    out, results = tiny_run
+    rec = results["identify"]
+    n = TINY["task"]["n_samples"]
+    assert json.loads((out / "identify" / "identified.json").read_text()) == rec["identified"]
+    assert [r["family"] for r in rec["identified"]] == TINY["identify"]["families"]
+    text = (out / "report.md").read_text()
+    assert "\n## Which model explains the study's numbers" in text
+    for r in rec["identified"]:
+        for name in ("nominal", "paper-ga", "paper-gs"):
+            ref = _energies_c_mujoco(r["parameters"], *params.COEFFICIENT_SETS[name], n)
+            assert rel_err(r["energies_J"][name], ref) < 1e-9, (r["family"], name)
+            assert r["residuals"][name] == r["energies_J"][name] - identify.TARGETS_J[name]
+        e = r["energies_J"]
+        row = f"| {r['family']} | {e['nominal']:.4f} | {e['paper-ga']:.4f} | {e['paper-gs']:.4f} |"
+        assert row in text
+        assert r["plausible"] == (
+            r["fits"] and r["plausibility"]["valid"] and r["plausibility"]["within_ranges"]
+        )
+    ours = _energies_c_mujoco(_ours_parameters(), *params.COEFFICIENT_SETS["nominal"], n)
+    assert rel_err(rec["ours"]["energies_J"]["nominal"], ours) < 1e-9
+    # the headline results: ours and the closest fits, each recomputed in its own model
+    params_of = {r["family"]: r["parameters"] for r in rec["identified"]}
+    params_of["ours"] = _ours_parameters()
+    assert "ours" in rec["headline"] and len(rec["headline"]) >= 2
+    for name, h in rec["headline"].items():
+        p = params_of[name]
+        gs = _energies_c_mujoco(p, *params.COEFFICIENT_SETS["paper-gs"], n)
+        assert rel_err(h["table5"]["energy_J"]["paper-gs"], gs) < 1e-9, name
+        (run,) = h["runs"]
+        assert rel_err(run["best_energy_J"], _energies_c_mujoco(p, run["B"], run["C"], n)) < 1e-9
+        nominal = h["table5"]["energy_J"]["nominal"]
+        assert abs(run["saving_percent"] - 100 * (1 - run["best_energy_J"] / nominal)) < 1e-9
+        assert f"| {name} | {nominal:.4f} |" in text
+        assert len(h["sensitivity"]["ranking_total"]) == 14
+    sens = rec["sensitivity"]["sobol"]
+    assert sens["n_base"] == 4 and set(sens["results"]) == set(identify.RESULT_NAMES)
+
+
+def _ours_parameters() -> dict:
+    from baxter_jax.physics.parametric import ModelParams
+
+    return ModelParams.default().to_dict()

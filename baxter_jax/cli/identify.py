@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         n_iterations=args.iterations,
         seed=args.seed,
         sobol_n=args.sobol_n,
+        headline=args.headline_budget > 0,
         headline_budget=args.headline_budget,
     )
     if args.json:

@@ -15,6 +15,7 @@ that a results folder can be re-run exactly. The defaults are the study's reprod
     [stepsize]      # presets, finite-difference steps, starts and iterations
     [export]        # rate of the exported trajectory CSVs (Hz)
     [simulation]    # the experiment in MuJoCo: controllers, physics step, clearance sweep
+    [identify]      # which model explains the study's numbers: families, multistart, budgets
 
 A stage whose ``presets`` list is empty is skipped. :meth:`Experiment.quick` gives the same
 pipeline on small budgets (``--quick``).
@@ -34,6 +35,7 @@ from baxter_jax.energy import ENERGY_MEASURES, Task
 from baxter_jax.physics.control import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.physics.dynamics import BACKENDS
 from baxter_jax.problem import PRESETS
+from baxter_jax.studies.identify import FAMILIES
 from baxter_jax.studies.optimization import METHODS as OPTIMIZERS
 from baxter_jax.studies.optimization import optimizer_config
 from baxter_jax.studies.stepsize import DEFAULT_STEPS, stepsize_config
@@ -43,6 +45,7 @@ METHODS = tuple(OPTIMIZERS)
 __all__ = [
     "Experiment",
     "ExportConfig",
+    "IdentifyConfig",
     "NumericsConfig",
     "OptimizeConfig",
     "SensitivityConfig",
@@ -304,6 +307,62 @@ class SimulationConfig:
                 )
 
 
+@dataclasses.dataclass(frozen=True)
+class IdentifyConfig:
+    """Which model explains the study's numbers (docs/identification.md), on the study's move.
+
+    ``families``: the parameter families identified from the study's three energies
+    (``n_starts`` Levenberg-Marquardt starts of ``n_iterations`` each, ``seed``);
+    ``stationarity_weight``, ``s0_weight``: the optional second-derivative terms (0: only
+    reported; they compile for minutes on a CPU); ``sobol_n``: Sobol' base rows of the results'
+    sensitivity to the 43 parameters (N (43 + 2) models; 0 skips it, the local derivatives too);
+    ``headline``: re-run the study's headline results (Table 5 savings, the optimum of CMA-ES
+    with the ``[optimize]`` budget and ``[optimize.cmaes]`` options on ``headline_presets``, the
+    coefficients' Sobol' ranking from ``headline_sobol_n`` base rows) in ours and the identified
+    models; ``run``: false skips the stage.
+    """
+
+    families: tuple[str, ...] = tuple(FAMILIES)
+    n_starts: int = 4
+    n_iterations: int = 40
+    seed: int = 0
+    stationarity_weight: float = 0.0
+    s0_weight: float = 0.0
+    sobol_n: int = 64
+    headline: bool = True
+    headline_presets: tuple[str, ...] = ("paper-t5",)
+    headline_sobol_n: int = 64
+    run: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self,
+            "families",
+            _choices("identify.families", self.families, tuple(FAMILIES), empty=False),
+        )
+        for name, low in (("n_starts", 1), ("n_iterations", 1), ("seed", 0), ("sobol_n", 0)):
+            value = _number(f"identify.{name}", getattr(self, name), low, integer=True)
+            object.__setattr__(self, name, value)
+        if self.sobol_n == 1:
+            raise _fail("identify.sobol_n", "needs 0 (skip) or at least 2 base rows, got 1")
+        for name in ("stationarity_weight", "s0_weight"):
+            object.__setattr__(self, name, _number(f"identify.{name}", getattr(self, name), 0.0))
+        object.__setattr__(
+            self,
+            "headline_presets",
+            _choices("identify.headline_presets", self.headline_presets, PRESETS, empty=False),
+        )
+        value = _number("identify.headline_sobol_n", self.headline_sobol_n, 0, integer=True)
+        if value == 1:
+            raise _fail("identify.headline_sobol_n", "needs 0 (skip) or at least 2, got 1")
+        object.__setattr__(self, "headline_sobol_n", value)
+        for name in ("headline", "run"):
+            if not isinstance(getattr(self, name), bool):
+                raise _fail(
+                    f"identify.{name}", f"expected true or false, got {getattr(self, name)!r}"
+                )
+
+
 TABLES: dict[str, type] = {
     "task": TaskConfig,
     "numerics": NumericsConfig,
@@ -312,6 +371,7 @@ TABLES: dict[str, type] = {
     "stepsize": StepsizeConfig,
     "export": ExportConfig,
     "simulation": SimulationConfig,
+    "identify": IdentifyConfig,
 }
 
 
@@ -328,6 +388,7 @@ class Experiment:
     stepsize: StepsizeConfig = dataclasses.field(default_factory=StepsizeConfig)
     export: ExportConfig = dataclasses.field(default_factory=ExportConfig)
     simulation: SimulationConfig = dataclasses.field(default_factory=SimulationConfig)
+    identify: IdentifyConfig = dataclasses.field(default_factory=IdentifyConfig)
 
     def __post_init__(self) -> None:
         for key in ("name", "description"):
@@ -388,6 +449,15 @@ class Experiment:
             ),
             simulation=dataclasses.replace(
                 self.simulation, dt_s=0.002, clearances_m=(0.0, 0.02, 0.05), fit_nominal=False
+            ),
+            identify=dataclasses.replace(
+                self.identify,
+                n_starts=2,
+                n_iterations=10,
+                stationarity_weight=0.0,
+                s0_weight=0.0,
+                sobol_n=16,
+                headline_sobol_n=16,
             ),
         )
 

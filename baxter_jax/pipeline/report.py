@@ -14,6 +14,7 @@ from typing import Any
 
 from baxter_jax import params
 from baxter_jax.studies.common import feasible
+from baxter_jax.studies.identify import study_section
 from baxter_jax.studies.simulation import report_section
 
 __all__ = ["write_report"]
@@ -467,6 +468,31 @@ def _experiment(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _identify(results: dict[str, Any]) -> list[str]:
+    """Which model explains the study's numbers (the identify stage; docs/identification.md)."""
+    record = results["identify"]
+    if "not_applicable" in record:
+        return [
+            "## Which model explains the study's numbers",
+            "",
+            f"Not run: {record['not_applicable']}.",
+            "",
+        ]
+    lines = [*study_section(record), ""]
+    cfg = record["config"]
+    lines += [
+        (
+            f"Identification: {cfg['n_starts']} Levenberg-Marquardt starts x "
+            f"{cfg['n_iterations']} iterations per family on {cfg['n_samples']} samples "
+            f"(float64); every number in `{record['folder']}/` (identified.json, run.json)."
+        ),
+        "",
+        f"![Per-joint energy shares]({record['folder']}/{record['files']['plot']})",
+        "",
+    ]
+    return lines
+
+
 def write_report(results: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write report.md from results.json's data; returns the path."""
     lines = _header(results)
@@ -480,6 +506,8 @@ def write_report(results: dict[str, Any], path: str | os.PathLike[str]) -> Path:
         lines += _stepsize(results)
     if results.get("experiment"):
         lines += _experiment(results)
+    if results.get("identify"):
+        lines += _identify(results)
     lines += _figures(results)
     lines += _trajectories(results)
     path = Path(path)

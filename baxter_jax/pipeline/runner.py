@@ -13,8 +13,12 @@ results folder and can be interrupted and resumed (``--resume DIR``) without los
 4. ``stepsize``: the finite-difference step-size study per preset (``stepsize/<preset>/``);
 5. ``export``: coefficients (JSON) and a CSV of t, q, qd, qdd, tau at ``export.rate_hz`` for every
    optimum and reference (``trajectories/``);
-6. ``figures``: PNG plots of trajectories, torques, power, convergence and energies (``plots/``);
-7. ``report``: ``report.md``, study vs ours, every number read from ``results.json``.
+6. ``experiment``: the study's experiment in MuJoCo simulation (``experiment/``);
+7. ``identify``: which model explains the study's numbers: the identification by family, the
+   results' sensitivity to the model and the headline results re-run in the identified models
+   (``identify/``, docs/identification.md);
+8. ``figures``: PNG plots of trajectories, torques, power, convergence and energies (``plots/``);
+9. ``report``: ``report.md``, study vs ours, every number read from ``results.json``.
 
 ``results.json`` holds the effective config, the provenance (versions, device, command), the
 wall time of every stage and every number; it is rewritten after each finished unit of work, and
@@ -63,6 +67,7 @@ STAGES = (
     "stepsize",
     "export",
     "experiment",
+    "identify",
     "figures",
     "report",
 )
@@ -395,6 +400,58 @@ def _experiment(run: _Run) -> None:
     )
 
 
+def _identify_not_applicable(experiment: Experiment) -> str | None:
+    """Why the identification does not apply to this experiment's task (None: it applies)."""
+    task = experiment.task
+    if (
+        tuple(task.start_deg) != params.START_DEG
+        or tuple(task.end_deg) != params.END_DEG
+        or task.t_final_s != params.T_FINAL_S
+    ):
+        return "the task is not the study's move (the identification fits the study's energies)"
+    if task.spring_stiffness_N_m != params.SPRING_STIFFNESS_N_M or task.energy_measure != "abs":
+        return "the task's spring or energy measure is not the study's (ours is the default model)"
+    return None
+
+
+def _identify(run: _Run) -> None:
+    """Which model explains the study's numbers (studies/identify.py), on the task's grid."""
+    from baxter_jax.studies import identify
+
+    cfg = run.experiment.identify
+    reason = _identify_not_applicable(run.experiment)
+    if reason is not None:
+        run.results["identify"] = {"not_applicable": reason}
+        run.log(f"identify: skipped: {reason}")
+        return
+    opt = run.experiment.optimize
+    study = identify.identification_study(
+        cfg.families,
+        n_samples=run.experiment.task.n_samples,
+        n_starts=cfg.n_starts,
+        n_iterations=cfg.n_iterations,
+        seed=cfg.seed,
+        weights=identify.Weights(stationarity=cfg.stationarity_weight, s0=cfg.s0_weight),
+        sobol_n=cfg.sobol_n,
+        headline=cfg.headline,
+        headline_budget=opt.budget,
+        headline_options=dict(opt.cmaes),
+        headline_dtype=run.experiment.numerics.dtype,
+        headline_presets=cfg.headline_presets,
+        headline_sobol_n=cfg.headline_sobol_n,
+        log=run.log,
+    )
+    folder = run.out / "identify"
+    folder.mkdir(exist_ok=True)
+    files = identify.write_identification(folder, study, run.results["provenance"])
+    run.results["identify"] = {**study, "folder": "identify", "files": files}
+    fits = [r["family"] for r in study["identified"] if r["plausible"]]
+    run.log(
+        "identify: "
+        + (f"plausible: {', '.join(fits)}" if fits else "no family gives a plausible model")
+    )
+
+
 def _figures(run: _Run) -> None:
     from baxter_jax.pipeline import figures
 
@@ -465,6 +522,7 @@ STAGE_FUNCTIONS = {
     "stepsize": _stepsize,
     "export": _export,
     "experiment": _experiment,
+    "identify": _identify,
     "figures": _figures,
     "report": _report,
 }
@@ -473,6 +531,8 @@ STAGE_FUNCTIONS = {
 def _skipped(experiment: Experiment, stage: str) -> bool:
     if stage == "experiment":
         return not experiment.simulation.run
+    if stage == "identify":
+        return not experiment.identify.run
     return (
         stage in ("optimize", "sensitivity", "stepsize") and not getattr(experiment, stage).presets
     )
@@ -545,6 +605,7 @@ _TABLE_STAGES = {
     "sensitivity": ("sensitivity",),
     "stepsize": ("stepsize",),
     "export": ("export",),
+    "identify": ("identify",),
     "description": ("report",),
 }
 # What a stage's partial work leaves in results.json before the stage is done.

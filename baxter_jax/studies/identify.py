@@ -23,6 +23,7 @@ differentiable function of them:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -185,6 +186,14 @@ def study_results(
         "projected_gradient": pg,
         "dE_dB_nominal": dE_dB,
     }
+
+
+@functools.cache
+def _compiled_study_results(n_samples: int):
+    """:func:`study_results` of the default arm, jitted once per grid: the identification and
+    :func:`ours_summary` share one compilation (it takes tens of seconds on a CPU)."""
+    torque = parametric.torque_with_params()
+    return jax.jit(lambda m: study_results(m, torque, n_samples))
 
 
 def _result_vector(out: dict[str, Array]) -> Array:
@@ -482,7 +491,11 @@ def identify(
     box_lo, box_hi = parametric.com_extent_boxes(arm)
     box = tuple(jnp.asarray(v, dtype) for v in (box_lo, box_hi, np.asarray(arm.com)))
     box_np = tuple(np.asarray(b) for b in box)
-    evaluate = jax.jit(lambda m: study_results(m, torque, n_samples))
+    evaluate = (
+        _compiled_study_results(n_samples)
+        if arm == ArmParams()
+        else jax.jit(lambda m: study_results(m, torque, n_samples))
+    )
     ours = evaluate(base)
     pg_ref = float(jnp.linalg.norm(ours["projected_gradient"]))
     scales = jnp.concatenate(
@@ -603,11 +616,13 @@ def identify(
 def ours_summary(n_samples: int = params.N_SAMPLES, arm: ArmParams | None = None) -> dict:
     """Our model's values of what :func:`identify` reports (the families table's first row)."""
     dtype = jnp.result_type(float)
-    torque = parametric.torque_with_params(arm)
     base = ModelParams.default(arm, dtype)
-    res = jax.tree_util.tree_map(
-        np.asarray, jax.jit(lambda m: study_results(m, torque, n_samples))(base)
-    )
+    if arm is None or arm == ArmParams():
+        evaluate = _compiled_study_results(n_samples)
+    else:
+        torque = parametric.torque_with_params(arm)
+        evaluate = jax.jit(lambda m: study_results(m, torque, n_samples))
+    res = jax.tree_util.tree_map(np.asarray, evaluate(base))
     energies = {s: float(e) for s, e in zip(SETS, res["energy_J"])}
     return {
         "energies_J": energies,
@@ -745,7 +760,8 @@ def _sensitivity_lines(sensitivity: dict[str, Any]) -> list[str]:
 def headline_in_model(
     model: ModelParams,
     *,
-    budget: int = 3000,
+    budget: int | None = 3000,
+    options: dict[str, Any] | None = None,
     seeds: Sequence[int] = (0,),
     presets: Sequence[str] = ("paper-t5",),
     method: str = "cmaes",
@@ -759,7 +775,8 @@ def headline_in_model(
 
     Returns ``table5_J``: E at the nominal and the Table 5 sets and their savings in that model;
     ``runs``: per preset and seed, the optimum of the project's optimizer (``method`` at
-    ``budget`` evaluations), its saving vs the model's own nominal and its coefficients;
+    ``budget`` evaluations with the Config overrides ``options``, in ``dtype``), its energy
+    re-evaluated in float64, the saving vs the model's own nominal and its coefficients;
     ``sensitivity`` (``sobol_n`` > 0): the Sobol' total-index ranking of the 14 coefficients on
     ``sobol_preset``'s box and the study's claims (S0/S1 lead, B over C) checked on it.
     """
@@ -779,14 +796,24 @@ def headline_in_model(
     runs = []
     for preset in presets:
         for seed in seeds:
-            best = optimize(method, preset, seed=seed, budget=budget, evaluator=ev, progress=False)
+            best = optimize(
+                method,
+                preset,
+                seed=seed,
+                budget=budget,
+                options=dict(options or {}),
+                evaluator=ev,
+                progress=False,
+            )
+            energy = float(ev64.energy(jnp.asarray(best["B"]), jnp.asarray(best["C"])))
             runs.append(
                 {
                     "preset": preset,
                     "seed": seed,
                     "method": method,
-                    "best_energy_J": best["best_energy_J"],
-                    "saving_percent": best["saving_percent"],
+                    "best_energy_J": energy,
+                    "best_energy_run_dtype_J": best["best_energy_J"],
+                    "saving_percent": 100.0 * (e[0] - energy) / e[0],
                     "B": best["B"],
                     "C": best["C"],
                     "feasible_strict": best["feasible_strict"],
@@ -797,6 +824,7 @@ def headline_in_model(
         "table5": table5,
         "runs": runs,
         "budget": budget,
+        "options": dict(options or {}),
         "method": method,
         "dtype": dtype,
     }
@@ -841,17 +869,17 @@ def _headline_lines(headline: dict[str, Any]) -> list[str]:
         "### The study's headline results re-run in the identified models",
         "",
         (
-            f"Per model: the Table 5 sets' energies and savings against the model's own nominal, "
-            f"the optimum of {first['method']} at {first['budget']} evaluations "
-            f"({first['dtype']}), and the Sobol' total-index ranking of the 14 coefficients "
+            "Per model: the Table 5 sets' energies and savings against the model's own nominal, "
+            f"the optimum of {first['method']} (run in {first['dtype']}, its energy re-evaluated "
+            "in float64), and the Sobol' total-index ranking of the 14 coefficients "
             "(the study: S0 and S1 lead, B over C)."
         ),
         "",
         (
             "| model | E nominal (J) | E Table 5 GS (J) | saving Table 5 GS | preset | optimum (J) | "
-            "saving of the optimum | strict-feasible |"
+            "saving of the optimum | evaluations | strict-feasible |"
         ),
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, h in headline.items():
         t = h["table5"]
@@ -864,11 +892,11 @@ def _headline_lines(headline: dict[str, Any]) -> list[str]:
             saving = "-" if saving is None else f"{saving:.2f} %"
             lines.append(
                 f"{head} | {r['preset']} (seed {r['seed']}) | {r['best_energy_J']:.4f} | "
-                f"{saving} | {'yes' if r['feasible_strict'] else 'no'} |"
+                f"{saving} | {r['evaluations']} | {'yes' if r['feasible_strict'] else 'no'} |"
             )
             head = "|  |  |  | "
         if not h["runs"]:
-            lines.append(f"{head} | - | - | - | - |")
+            lines.append(f"{head} | - | - | - | - | - |")
     with_sens = {n: h["sensitivity"] for n, h in headline.items() if "sensitivity" in h}
     if with_sens:
         s0 = next(iter(with_sens.values()))
@@ -902,14 +930,19 @@ def identification_study(
     seed: int = 0,
     weights: Weights = Weights(),
     sobol_n: int = 256,
-    headline_budget: int = 0,
+    headline: bool = False,
+    headline_budget: int | None = 3000,
+    headline_options: dict[str, Any] | None = None,
+    headline_dtype: str = "float64",
     headline_presets: Sequence[str] = ("paper-t5",),
     headline_sobol_n: int = 64,
     log=None,
 ) -> dict[str, Any]:
     """The whole identification, in memory: the families, our model's row, the sensitivity of the
     study's results to the model (``sobol_n`` > 0) and the headline results re-run in the models of
-    :func:`headline_models` (``headline_budget`` > 0). Returns JSON-ready data with the wall time
+    :func:`headline_models` (``headline``: CMA-ES at ``headline_budget`` evaluations with the
+    Config overrides ``headline_options`` in ``headline_dtype``, see :func:`headline_in_model`).
+    Returns JSON-ready data with the wall time
     of every part; :func:`write_identification` writes it, :func:`identification_section` shows it.
     """
     import time
@@ -942,13 +975,15 @@ def identification_study(
         }
         timings["sensitivity_s"] = time.perf_counter() - t1
         log(f"identify: sensitivity to the model in {timings['sensitivity_s']:.1f} s")
-    headline = None
-    if headline_budget > 0:
+    results = None
+    if headline:
         t2 = time.perf_counter()
-        headline = {
+        results = {
             name: headline_in_model(
                 model,
                 budget=headline_budget,
+                options=headline_options,
+                dtype=headline_dtype,
                 presets=headline_presets,
                 seeds=(seed,),
                 n_samples=n_samples,
@@ -957,9 +992,7 @@ def identification_study(
             for name, model in headline_models(records).items()
         }
         timings["headline_s"] = time.perf_counter() - t2
-        log(
-            f"identify: headline results in {len(headline)} models in {timings['headline_s']:.1f} s"
-        )
+        log(f"identify: headline results in {len(results)} models in {timings['headline_s']:.1f} s")
     return {
         "identified": records,
         "ours": {
@@ -971,7 +1004,7 @@ def identification_study(
             "dE_dB_nominal": np.asarray(ours["dE_dB_nominal"]).tolist(),
         },
         "sensitivity": sensitivity,
-        "headline": headline,
+        "headline": results,
         "config": {
             "families": list(families),
             "n_samples": n_samples,
@@ -980,7 +1013,10 @@ def identification_study(
             "seed": seed,
             "weights": dataclasses.asdict(weights),
             "sobol_n": sobol_n,
+            "headline": headline,
             "headline_budget": headline_budget,
+            "headline_options": dict(headline_options or {}),
+            "headline_dtype": headline_dtype,
             "headline_presets": list(headline_presets),
             "headline_sobol_n": headline_sobol_n,
         },
@@ -1033,8 +1069,9 @@ def run_identification(out_dir: str, families: Sequence[str] = tuple(FAMILIES), 
     from baxter_jax.util.io import new_results_dir
 
     with new_results_dir(out_dir) as claim:
+        info = run_info()  # the source revision and command as the run starts
         study = identification_study(families, **kwargs)
-        write_identification(claim.path, study, run_info())
+        write_identification(claim.path, study, info)
     return {
         "identified": study["identified"],
         "section": study_section(study),
