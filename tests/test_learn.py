@@ -35,7 +35,7 @@ def tiny(**train) -> learn.LearnConfig:
             **{
                 "steps": 16,
                 "batch_size": 8,
-                "learning_rate": 3e-2,
+                "learning_rate": 1e-2,
                 "warmup_steps": 2,
                 "n_samples": 21,
                 "checkpoint_every": 8,
@@ -102,17 +102,23 @@ def test_training_reduces_the_objective():
     assert after < 0.9 * before, (before, after)
 
 
-def test_loss_gradient_matches_central_differences_float64():
+@pytest.mark.parametrize(("output", "noise"), [("sigmoid", 0.3), ("clip", 0.05)])
+def test_loss_gradient_matches_central_differences_float64(output, noise):
     config = dataclasses.replace(
-        tiny(n_samples=11), dtype="float64", policy=learn.PolicyConfig(hidden=(3,))
+        tiny(n_samples=11),
+        dtype="float64",
+        policy=learn.PolicyConfig(hidden=(3,), output=output),
     )
     policy = learn.policy_of(config)
     ev = learn.evaluator_for(config, config.train.n_samples)
     loss = jax.jit(learn.training_loss(policy, ev, config.train.penalty_weight_J))
     net = policy.init(jax.random.PRNGKey(4), jnp.float64)
     keys = iter(jax.random.split(jax.random.PRNGKey(5), 8))
-    net = jax.tree.map(lambda x: x + 0.3 * jax.random.normal(next(keys), x.shape, x.dtype), net)
+    net = jax.tree.map(lambda x: x + noise * jax.random.normal(next(keys), x.shape, x.dtype), net)
     moves = config.moves.sample(jax.random.PRNGKey(6), 4, jnp.float64)
+    v = policy.raw_units(net, moves)
+    # inside the box the straight-through clip is the identity: its gradient is the true one
+    assert bool(jnp.all((v > learn.INSIDE_MARGIN) & (v < 1 - learn.INSIDE_MARGIN)))
     flat, unravel = jax.flatten_util.ravel_pytree(net)
     grad = np.asarray(jax.flatten_util.ravel_pytree(jax.grad(loss)(net, moves))[0])
     f = jax.jit(lambda v: loss(unravel(v), moves))
@@ -136,6 +142,52 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     for a, b in zip(jax.tree.leaves(whole["opt"]), jax.tree.leaves(resumed["opt"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(whole["loss_J"], resumed["loss_J"])
+
+
+def test_clip_output_reaches_a_bound_and_its_excess_is_penalized():
+    config = tiny()
+    policy = learn.policy_of(config)
+    net = policy.init(jax.random.PRNGKey(0))
+    net["layers"][-1]["b"] = net["layers"][-1]["b"].at[0].set(2.0).at[7].set(-1.0)
+    moves = config.moves.sample(jax.random.PRNGKey(1), 5, jnp.float32)
+    u_B, u_C = policy.units(net, moves)
+    np.testing.assert_array_equal(np.asarray(u_B[:, 0]), np.float32(1 - learn.INSIDE_MARGIN))
+    np.testing.assert_array_equal(np.asarray(u_C[:, 0]), np.float32(learn.INSIDE_MARGIN))
+    np.testing.assert_array_equal(np.asarray(u_B[:, 1:]), np.float32(0.5))
+    ev = learn.evaluator_for(config, config.train.n_samples)
+    plain = learn.training_loss(policy, ev, 100.0)(net, moves)
+    with_excess = learn.training_loss(policy, ev, 100.0, excess_weight_J=10.0)(net, moves)
+    # v = 2.5 and -0.5: excess 1.5 and 0.5 beyond the box, 10 J x (1.5^2 + 0.5^2) per move
+    assert float(with_excess - plain) == pytest.approx(25.0, rel=1e-5)
+
+
+def test_distillation_regresses_on_solutions_from_the_box_centre_and_resumes(tmp_path):
+    config = tiny(distill_moves=6, distill_steps=10, distill_iterations=5, steps=14)
+    targets = learn.distillation_set(config)
+    ev = learn.evaluator_for(config, params.N_SAMPLES)
+    moves = Move(*(jnp.asarray(targets[k]) for k in ("start_deg", "end_deg", "t_final_s")))
+    centre = ev.objective(
+        *learn.box_coefficients(
+            jnp.full((6, 7), 0.5), jnp.full((6, 7), 0.5), moves.t_final_s, "hull"
+        ),
+        moves,
+    )
+    # the solver improves on (or keeps) its starting point, the box centre, on every move
+    assert np.all(targets["objective_J"] <= np.asarray(centre) + 1e-4)
+    assert np.any(targets["objective_J"] < np.asarray(centre) - 1e-3)
+    policy = learn.policy_of(config)
+    regress = learn.distillation_loss(policy)
+    before = float(regress(policy.init(jax.random.PRNGKey(0)), moves, jnp.asarray(targets["u"])))
+    whole = learn.train(config, tmp_path / "whole")
+    (tmp_path / "part").mkdir()
+    learn.train(config, tmp_path / "part", max_steps=4)  # killed inside the distillation
+    assert (tmp_path / "part" / "checkpoint" / "distill.npz").is_file()
+    resumed = learn.train(config, tmp_path / "part")
+    for a, b in zip(jax.tree.leaves(whole["net"]), jax.tree.leaves(resumed["net"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(whole["loss_J"], resumed["loss_J"])
+    after = learn.train(config, max_steps=10)  # distillation phase only
+    assert float(regress(after["net"], moves, jnp.asarray(targets["u"]))) < before
 
 
 def write_tiny_toml(path: Path) -> Path:
@@ -174,6 +226,8 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
         assert len(row["B"]) == len(row["C"]) == 7 and isinstance(row["feasible"], bool)
         expected = 100 * (row["energy_J"] - row["optimum_energy_J"]) / row["optimum_energy_J"]
         assert row["gap_percent"] == pytest.approx(expected)
+        if row["feasible"]:  # the policy's output is one of the optimum's candidates
+            assert row["gap_percent"] >= -1e-4
     # B and C are the study's convention: re-evaluating them at 1201 samples gives energy_J
     ev = learn.evaluator_for(learn.load_config(config, quick=True), params.N_SAMPLES)
     move = Move(
@@ -202,6 +256,10 @@ def test_config_validation_names_the_key(tmp_path):
         learn.TrainConfig(steps=10, warmup_steps=10)
     with pytest.raises(ValueError, match=r"heldout\.lr.*unknown key"):
         learn.LearnConfig.from_dict({"heldout": {"lr": 0.1}})
+    with pytest.raises(ValueError, match=r"train\.distill_steps"):
+        learn.TrainConfig(distill_moves=8)
+    with pytest.raises(ValueError, match=r"policy\.output"):
+        learn.PolicyConfig(output="tanh")
     with pytest.raises(ValueError, match=r"config: epochs: unknown key"):
         learn.LearnConfig.from_dict({"epochs": 3})
     bad = tmp_path / "bad.toml"

@@ -24,13 +24,24 @@ at 6 s the hull's optima average 25.22 J, the normalized box's 26.14 J, the stud
 best or within 0.1 % of it at both ends, so the policy uses it. :func:`compare_boxes` repeats
 the measurement in every run (summary.json).
 
-**Strictly inside.** Each output is ``lo + (hi - lo) (m + (1 - 2 m) sigmoid(z))`` with
-``m = INSIDE_MARGIN``: never on a bound (also in float32), and the gradient never vanishes.
+**Strictly inside.** ``policy.output = "clip"`` (the default): unit coordinates
+``clip(1/2 + z, m, 1 - m)`` with a straight-through gradient, m = ``INSIDE_MARGIN``: a bound is
+reached exactly (47 % of the per-move optima's unit coordinates lie within 0.02 of a bound, docs/
+learning.md), never crossed (also in float32), and a small quadratic penalty on the unclipped
+excess keeps the logits from running away beyond it. ``"sigmoid"``: ``m + (1 - 2 m)
+sigmoid(z)``, whose gradient vanishes towards the bounds.
+
+**Distillation** (off by default, ``train.distill_*``): per-move solutions from the box
+centre, computed in batch by :func:`optimize_moves`, regressed on before the objective
+training.
 
 **The per-move optimum** (:func:`optimize_moves`): a batched multistart projected Adam in the
 same box, all (move, start) lanes at once under one ``jit``: uniform starts in the box, the
 energy alone first (the relaxation, as the project's multistart does), then the constrained
-objective from there, the best lane per move by its constrained objective at 1201 samples.
+objective from there; on held-out moves two warm lanes more (the box centre and the policy's
+own output, strict objective only), and their starting points stay candidates; the best
+candidate per move by its constrained objective at 1201 samples. So the optimum is never a
+weaker point than the policy's, and a feasible policy's gap is >= 0.
 :func:`reference_optimum` runs the project's multistart (:mod:`baxter_jax.optim.multistart`,
 the runner's default budget for ``strict``) on one move, to measure the batched optimizer's gap.
 """
@@ -68,7 +79,10 @@ from baxter_jax.util.io import write_json_atomic, write_text_atomic
 
 __all__ = [
     "BOXES",
+    "DISTILL_CHUNK",
     "INSIDE_MARGIN",
+    "MOVE_GRADIENTS",
+    "OUTPUTS",
     "T_REFERENCE_S",
     "HeldoutConfig",
     "LearnConfig",
@@ -78,12 +92,16 @@ __all__ = [
     "TrainConfig",
     "box_coefficients",
     "box_units",
+    "center_lanes",
     "compare_boxes",
+    "distillation_loss",
+    "distillation_set",
     "evaluate_heldout",
     "evaluator_for",
     "heldout_moves",
     "load_config",
     "load_policy",
+    "normalized_move_loss",
     "optimize_moves",
     "optimizer_of",
     "policy_of",
@@ -95,6 +113,8 @@ __all__ = [
 
 T_REFERENCE_S = params.T_FINAL_S  # the duration the study's box was made for
 BOXES = ("normalized", "study", "hull")
+OUTPUTS = ("clip", "sigmoid")
+MOVE_GRADIENTS = ("normalized", "raw")
 ACTIVATIONS: dict[str, Callable[[Array], Array]] = {
     "silu": jax.nn.silu,
     "tanh": jnp.tanh,
@@ -203,6 +223,7 @@ class PolicyConfig(_Section):
     hidden: tuple[int, ...] = (128, 128, 128)
     activation: str = "silu"
     box: str = "hull"
+    output: str = "clip"
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, str) or not isinstance(self.hidden, (list, tuple)):
@@ -213,16 +234,37 @@ class PolicyConfig(_Section):
         object.__setattr__(self, "hidden", widths)
         _choice(self._where("activation"), self.activation, tuple(ACTIVATIONS))
         _choice(self._where("box"), self.box, BOXES)
+        _choice(self._where("output"), self.output, OUTPUTS)
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(_Section):
     """Adam with linear warm-up and cosine decay to ``final_lr_fraction * learning_rate``,
     gradients clipped to a global norm of ``clip_norm``; a fresh batch of random moves per step;
-    ``n_samples`` time samples per trajectory (also for the per-move optimum's gradients)."""
+    ``n_samples`` time samples per trajectory (also for the per-move optimum's gradients).
+
+    ``move_gradient``: ``"raw"``, the gradient of the batch's mean objective; ``"normalized"``,
+    each move's gradient with respect to its 14 unit coordinates scaled to unit length before
+    it is passed back through the network (:func:`normalized_move_loss`), so that every move
+    of the batch pulls as hard as any other, as each lane of a per-move Adam does. Measured
+    worse (docs/learning.md: it weakens the penalty's pull and loses feasibility), kept as an
+    option.
+
+    ``excess_weight_J``: with ``policy.output = "clip"``, the loss adds this weight times the
+    mean squared distance of the unclipped unit coordinates from the box (keeps them from
+    running off beyond a bound, where the straight-through gradient would push them on).
+
+    Distillation (off with ``distill_moves = 0``): before training, ``distill_moves`` random
+    moves (their own key) are solved in one batch by projected Adam from the box centre
+    (``distill_iterations`` steps of ``distill_solver_lr`` on the constrained objective, see
+    :func:`optimize_moves`); the first ``distill_steps`` of the ``steps`` regress the policy's
+    unit coordinates on those solutions (mean squared error, batches of ``batch_size`` drawn
+    from them), the rest train on the constrained objective, each phase with its own warm-up
+    and cosine decay (peak ``learning_rate``, then ``finetune_learning_rate``).
+    """
 
     SECTION: ClassVar[str] = "train"
-    steps: int = 4000
+    steps: int = 8000
     batch_size: int = 256
     learning_rate: float = 1e-3
     warmup_steps: int = 100
@@ -231,6 +273,13 @@ class TrainConfig(_Section):
     n_samples: int = params.N_SAMPLES
     penalty_weight_J: float = params.PENALTY_WEIGHT_J
     checkpoint_every: int = 200
+    excess_weight_J: float = 10.0
+    move_gradient: str = "raw"
+    distill_moves: int = 0
+    distill_steps: int = 0
+    distill_iterations: int = 300
+    distill_solver_lr: float = 0.02
+    finetune_learning_rate: float = 1e-3
 
     def __post_init__(self) -> None:
         w = self._where
@@ -238,13 +287,35 @@ class TrainConfig(_Section):
         _int(w("batch_size"), self.batch_size, 1)
         _float(w("learning_rate"), self.learning_rate, 0.0)
         _int(w("warmup_steps"), self.warmup_steps, 0)
-        if self.warmup_steps >= self.steps:
-            raise _fail(w("warmup_steps"), f"must be < steps ({self.steps})")
         _float(w("final_lr_fraction"), self.final_lr_fraction, 0.0, 1.0, open_low=False)
         _float(w("clip_norm"), self.clip_norm, 0.0)
         _int(w("n_samples"), self.n_samples, 2)
         _float(w("penalty_weight_J"), self.penalty_weight_J, 0.0)
         _int(w("checkpoint_every"), self.checkpoint_every, 1)
+        _float(w("excess_weight_J"), self.excess_weight_J, 0.0, open_low=False)
+        _choice(w("move_gradient"), self.move_gradient, MOVE_GRADIENTS)
+        _int(w("distill_moves"), self.distill_moves, 0)
+        _int(w("distill_steps"), self.distill_steps, 0)
+        _int(w("distill_iterations"), self.distill_iterations, 1)
+        _float(w("distill_solver_lr"), self.distill_solver_lr, 0.0, 1.0)
+        _float(w("finetune_learning_rate"), self.finetune_learning_rate, 0.0)
+        if (self.distill_moves == 0) != (self.distill_steps == 0):
+            raise _fail(
+                w("distill_steps"),
+                f"distill_moves ({self.distill_moves}) and distill_steps "
+                f"({self.distill_steps}) must both be 0 or both > 0",
+            )
+        if self.distill_steps >= self.steps:
+            raise _fail(w("distill_steps"), f"must be < steps ({self.steps})")
+        for phase in self.phases():
+            if self.warmup_steps >= phase:
+                raise _fail(w("warmup_steps"), f"must be < every phase's steps ({phase})")
+
+    def phases(self) -> tuple[int, ...]:
+        """Steps of each phase: (distillation, objective), or (objective,) without it."""
+        if self.distill_steps:
+            return (self.distill_steps, self.steps - self.distill_steps)
+        return (self.steps,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,7 +336,7 @@ class HeldoutConfig(_Section):
     relaxed_iterations: int = 200
     strict_iterations: int = 300
     learning_rate: float = 0.02
-    reference_moves: int = 4
+    reference_moves: int = 2
     box_comparison_moves: int = 16
 
     def __post_init__(self) -> None:
@@ -426,15 +497,32 @@ class Policy:
         t = jnp.broadcast_to(t[..., None], start.shape[:-1] + (1,))
         return jnp.concatenate([start, end, end - start, t], axis=-1)
 
-    def units(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
-        """Unit box coordinates (u_B, u_C), each (..., 7) strictly inside (0, 1)."""
+    def raw_units(self, net: Mapping[str, Any], move: Move) -> Array:
+        """(..., 14) the network's unbounded unit coordinates v (u_B then u_C) before the box.
+
+        ``output="clip"``: v = 1/2 + z, the box is [0, 1] in v; ``"sigmoid"``: v = sigmoid(z)."""
         act = ACTIVATIONS[self.config.activation]
         h = self.features(move)
         *hidden, last = net["layers"]
         for layer in hidden:
             h = act(h @ layer["w"] + layer["b"])
         z = h @ last["w"] + last["b"]
-        u = INSIDE_MARGIN + (1.0 - 2.0 * INSIDE_MARGIN) * jax.nn.sigmoid(z)
+        return 0.5 + z if self.config.output == "clip" else jax.nn.sigmoid(z)
+
+    def units(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
+        """Unit box coordinates (u_B, u_C), each (..., 7) strictly inside (0, 1).
+
+        ``output="clip"``: v clipped to [m, 1 - m] with a straight-through gradient (the
+        gradient at the clipped point passes to v unchanged, as a projected gradient step does),
+        so a bound is reached exactly where the optimum lies on it; ``"sigmoid"``:
+        m + (1 - 2 m) v, whose gradient vanishes towards the bounds."""
+        v = self.raw_units(net, move)
+        if self.config.output == "clip":
+            # clip(v) + 0 exactly in the forward pass, gradient 1 (straight through)
+            clipped = jax.lax.stop_gradient(jnp.clip(v, INSIDE_MARGIN, 1.0 - INSIDE_MARGIN))
+            u = clipped + (v - jax.lax.stop_gradient(v))
+        else:
+            u = INSIDE_MARGIN + (1.0 - 2.0 * INSIDE_MARGIN) * v
         return u[..., :N], u[..., N:]
 
     def __call__(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
@@ -467,26 +555,89 @@ def _jdtype(config: LearnConfig) -> Any:
 
 
 def optimizer_of(train: TrainConfig) -> optax.GradientTransformation:
-    """Gradient clipping then Adam on a warm-up + cosine schedule."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0,
-        peak_value=train.learning_rate,
-        warmup_steps=train.warmup_steps,
-        decay_steps=train.steps,
-        end_value=train.learning_rate * train.final_lr_fraction,
-    )
-    return optax.chain(optax.clip_by_global_norm(train.clip_norm), optax.adam(schedule))
+    """Gradient clipping then Adam on a warm-up + cosine schedule (one per phase)."""
+
+    def schedule(peak: float, steps: int) -> optax.Schedule:
+        return optax.warmup_cosine_decay_schedule(
+            init_value=0.0,
+            peak_value=peak,
+            warmup_steps=train.warmup_steps,
+            decay_steps=steps,
+            end_value=peak * train.final_lr_fraction,
+        )
+
+    if train.distill_steps:
+        distill, objective = train.phases()
+        lr = optax.join_schedules(
+            [
+                schedule(train.learning_rate, distill),
+                schedule(train.finetune_learning_rate, objective),
+            ],
+            [distill],
+        )
+    else:
+        lr = schedule(train.learning_rate, train.steps)
+    return optax.chain(optax.clip_by_global_norm(train.clip_norm), optax.adam(lr))
 
 
 def training_loss(
-    policy: Policy, evaluator: Evaluator, penalty_weight_J: float
+    policy: Policy, evaluator: Evaluator, penalty_weight_J: float, excess_weight_J: float = 0.0
 ) -> Callable[[Any, Move], Array]:
-    """loss(net, moves) -> () J: the mean constrained objective of the policy's trajectories."""
+    """loss(net, moves) -> () J: the mean constrained objective of the policy's trajectories,
+    plus ``excess_weight_J`` times the mean squared excess of the unclipped unit coordinates
+    beyond the box (``policy.output = "clip"``; 0 inside the box)."""
 
     def loss(net: Any, moves: Move) -> Array:
+        return sum(_loss_terms(policy, evaluator, penalty_weight_J, excess_weight_J, net, moves))
+
+    return loss
+
+
+def _loss_terms(policy, evaluator, penalty_weight_J, excess_weight_J, net, moves, objective=True):
+    """(mean objective, excess term) of a batch, both in J (``objective=False``: 0, excess)."""
+    excess = jnp.zeros((), jnp.result_type(moves.start_deg))
+    values = excess
+    if objective:
         B, C = policy(net, moves)
         values = evaluator.objective(B, C, moves, penalty_weight_J=penalty_weight_J, gradient=True)
-        return jnp.mean(values)
+    if policy.config.output == "clip" and excess_weight_J > 0:
+        v = policy.raw_units(net, moves)
+        excess = excess_weight_J * jnp.mean(jnp.sum((v - jnp.clip(v, 0.0, 1.0)) ** 2, axis=-1))
+    return jnp.mean(values), excess
+
+
+def normalized_move_loss(
+    policy: Policy, evaluator: Evaluator, penalty_weight_J: float
+) -> Callable[[Any, Move], tuple[Array, Array]]:
+    """loss(net, moves) -> (surrogate, mean objective J): the surrogate's gradient with respect
+    to the parameters is J^T g^ averaged over the moves, where J is the Jacobian of a move's
+    unit coordinates u (14) and g^ = g / |g| its objective's gradient g = d objective / d u
+    scaled to unit length (0 where g is 0 or not finite)."""
+    box = policy.config.box
+
+    def objective_of_units(u: Array, moves: Move) -> Array:
+        B, C = box_coefficients(u[..., :N], u[..., N:], moves.t_final_s, box)
+        values = evaluator.objective(B, C, moves, penalty_weight_J=penalty_weight_J, gradient=True)
+        return jnp.sum(jnp.where(jnp.isfinite(values), values, 0.0)), values
+
+    def loss(net: Any, moves: Move) -> tuple[Array, Array]:
+        u = jnp.concatenate(policy.units(net, moves), axis=-1)
+        g, values = jax.grad(objective_of_units, has_aux=True)(jax.lax.stop_gradient(u), moves)
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        norm = jnp.linalg.norm(g, axis=-1, keepdims=True)
+        g_hat = jnp.where(norm > 0, g / jnp.where(norm > 0, norm, 1.0), 0.0)
+        surrogate = jnp.mean(jnp.sum(jax.lax.stop_gradient(g_hat) * u, axis=-1))
+        return surrogate, jnp.mean(values)
+
+    return loss
+
+
+def distillation_loss(policy: Policy) -> Callable[[Any, Move, Array], Array]:
+    """loss(net, moves, u) -> (): mean over moves of the squared distance of the policy's
+    unclipped unit coordinates (14 per move) from the solutions u (..., 14)."""
+
+    def loss(net: Any, moves: Move, u: Array) -> Array:
+        return jnp.mean(jnp.sum((policy.raw_units(net, moves) - u) ** 2, axis=-1))
 
     return loss
 
@@ -519,23 +670,115 @@ def _save_checkpoint(folder: Path, state: dict[str, Any]) -> None:
     )
 
 
+DISTILL_CHUNK = 2048  # distillation moves solved per compiled batch (bounds the memory)
+
+
+def _distill_key(seed: int) -> Array:
+    """The distillation moves' key (apart from the others, so that adding them moved none)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), 0x5EED)
+
+
+def distillation_set(config: LearnConfig, log: Callable[[str], None] | None = None) -> dict:
+    """The distillation targets: ``distill_moves`` random moves and their solutions by projected
+    Adam from the box centre (:func:`optimize_moves`, gradients with ``train.n_samples``), in
+    chunks of ``DISTILL_CHUNK``. Returns start_deg, end_deg (D, 7), t_final_s (D,), u (D, 14)
+    (unit coordinates), objective_J (D,) at 1201 samples, wall_s."""
+    t = config.train
+    dtype = _jdtype(config)
+    moves = config.moves.sample(_distill_key(config.seed), t.distill_moves, dtype)
+    grad_ev = evaluator_for(config, t.n_samples)
+    final_ev = evaluator_for(config, params.N_SAMPLES)
+    chunk = min(DISTILL_CHUNK, t.distill_moves)
+    n_chunks = -(-t.distill_moves // chunk)
+    padded = jax.tree.map(lambda x: jnp.resize(x, (n_chunks * chunk, *x.shape[1:])), moves)
+    us, values = [], []
+    t0 = time.perf_counter()
+    for i in range(n_chunks):
+        part = jax.tree.map(lambda x, i=i: x[i * chunk : (i + 1) * chunk], padded)
+        best = optimize_moves(
+            grad_ev,
+            final_ev,
+            part,
+            jax.random.PRNGKey(0),  # unused: no random lanes
+            box=config.policy.box,
+            starts=0,
+            relaxed_iterations=0,
+            strict_iterations=t.distill_iterations,
+            learning_rate=t.distill_solver_lr,
+            penalty_weight_J=t.penalty_weight_J,
+            initial=center_lanes(chunk, dtype),
+        )
+        us.append(np.asarray(best["u"]))
+        values.append(np.asarray(best["objective_J"]))
+        if log is not None:
+            log(f"distillation targets: {min((i + 1) * chunk, t.distill_moves)}/{t.distill_moves}")
+    n = t.distill_moves
+    return {
+        "start_deg": np.asarray(moves.start_deg),
+        "end_deg": np.asarray(moves.end_deg),
+        "t_final_s": np.asarray(moves.t_final_s),
+        "u": np.concatenate(us)[:n],
+        "objective_J": np.concatenate(values)[:n],
+        "wall_s": np.float64(time.perf_counter() - t0),
+    }
+
+
+def _step_config(config: LearnConfig) -> LearnConfig:
+    """The training steps depend on neither the name nor the held-out settings."""
+    return dataclasses.replace(config, name="learn", heldout=HeldoutConfig())
+
+
 @functools.cache
 def _train_step(config: LearnConfig) -> Callable[[Any, Any, Array], tuple[Any, Any, Array]]:
-    """The jitted step (net, opt, k) -> (net, opt, loss of step k's batch); one per config."""
-    loss = training_loss(
-        policy_of(config),
-        evaluator_for(config, config.train.n_samples),
-        config.train.penalty_weight_J,
-    )
-    tx = optimizer_of(config.train)
+    """The jitted objective step (net, opt, k) -> (net, opt, mean objective of step k's batch)."""
+    t = config.train
+    policy = policy_of(config)
+    evaluator = evaluator_for(config, t.n_samples)
+    tx = optimizer_of(t)
     key = _keys(config.seed)["train"]
-    batch, dtype = config.train.batch_size, _jdtype(config)
+    batch, dtype = t.batch_size, _jdtype(config)
+
+    normalized = normalized_move_loss(policy, evaluator, t.penalty_weight_J)
+
+    def loss(net: Any, moves: Move) -> tuple[Array, Array]:
+        if t.move_gradient == "normalized":
+            surrogate, objective = normalized(net, moves)
+            _, excess = _loss_terms(policy, None, 0.0, t.excess_weight_J, net, moves, False)
+            return surrogate + excess, objective
+        objective, excess = _loss_terms(
+            policy, evaluator, t.penalty_weight_J, t.excess_weight_J, net, moves
+        )
+        return objective + excess, objective
 
     @jax.jit
     def step_fn(net: Any, opt: Any, k: Array) -> tuple[Any, Any, Array]:
         moves = config.moves.sample(jax.random.fold_in(key, k), batch, dtype)
-        value, grads = jax.value_and_grad(loss)(net, moves)
+        (_, value), grads = jax.value_and_grad(loss, has_aux=True)(net, moves)
         updates, opt = tx.update(grads, opt, net)
+        return optax.apply_updates(net, updates), opt, value
+
+    return step_fn
+
+
+@functools.cache
+def _distill_step(config: LearnConfig) -> Callable[..., tuple[Any, Any, Array]]:
+    """The jitted regression step (net, opt, k, moves, u) -> (net, opt, mean objective of the
+    batch's policy trajectories, for the training curve); batch k drawn from the set."""
+    t = config.train
+    policy = policy_of(config)
+    evaluator = evaluator_for(config, t.n_samples)
+    regress = distillation_loss(policy)
+    tx = optimizer_of(t)
+    key = _keys(config.seed)["train"]
+
+    @jax.jit
+    def step_fn(net: Any, opt: Any, k: Array, moves: Move, u: Array) -> tuple[Any, Any, Array]:
+        idx = jax.random.randint(jax.random.fold_in(key, k), (t.batch_size,), 0, u.shape[0])
+        batch = jax.tree.map(lambda x: x[idx], moves)
+        grads = jax.grad(regress)(net, batch, u[idx])
+        updates, opt = tx.update(grads, opt, net)
+        B, C = policy(net, batch)
+        value = jnp.mean(evaluator.objective(B, C, batch, penalty_weight_J=t.penalty_weight_J))
         return optax.apply_updates(net, updates), opt, value
 
     return step_fn
@@ -551,10 +794,12 @@ def train(
     """Train the policy; resumes from ``folder/checkpoint`` when it holds one.
 
     Step k draws its moves from ``fold_in(key, k)``, so a resumed run is bitwise the
-    uninterrupted one (on the CPU). ``max_steps``: stop after that many steps in all (as a kill
-    would; train again on the folder to finish). Returns the state: ``net`` (the parameters),
-    ``opt``, ``step``, ``loss_J`` (steps,) mean constrained objective per step (J, NaN where not
-    run), ``wall_s`` (steps,) cumulative training wall time (s).
+    uninterrupted one (on the CPU); the distillation set is computed once and kept in
+    ``folder/checkpoint/distill.npz``. ``max_steps``: stop after that many steps in all (as a
+    kill would; train again on the folder to finish). Returns the state: ``net`` (the
+    parameters), ``opt``, ``step``, ``loss_J`` (steps,) mean constrained objective per step (J,
+    NaN where not run; during distillation that of the regressed batch), ``wall_s`` (steps,)
+    cumulative training wall time (s), and ``distill_wall_s`` (s; 0 without distillation).
     """
     folder = None if folder is None else Path(folder)
     state = _initial_state(config)
@@ -562,24 +807,56 @@ def train(
     if ckpt is not None and ckpt.exists():
         state = load_state(ckpt, state)
         state["loss_J"], state["wall_s"] = np.array(state["loss_J"]), np.array(state["wall_s"])
-    # the step depends on neither the name nor the held-out settings: one compilation for all
-    step_fn = _train_step(dataclasses.replace(config, name="learn", heldout=HeldoutConfig()))
-    total = config.train.steps if max_steps is None else min(max_steps, config.train.steps)
+    t = config.train
+    total = t.steps if max_steps is None else min(max_steps, t.steps)
     start = int(state["step"])
+    distill = _distillation(config, folder, log) if t.distill_steps else None
+    # one compilation for every config that differs only in name or held-out settings
+    step_fn = _train_step(_step_config(config))
+    distill_fn = _distill_step(_step_config(config)) if distill is not None else None
     wall0 = float(state["wall_s"][start - 1]) if start else 0.0
     net, opt = state["net"], state["opt"]
     t0 = time.perf_counter()
     for k in range(start, total):
-        net, opt, value = step_fn(net, opt, jnp.int32(k))
+        if k < t.distill_steps:
+            net, opt, value = distill_fn(net, opt, jnp.int32(k), distill["moves"], distill["u"])
+        else:
+            net, opt, value = step_fn(net, opt, jnp.int32(k))
         state["loss_J"][k] = float(value)
         state["wall_s"][k] = wall0 + time.perf_counter() - t0
         done = k + 1
-        if folder is not None and (done % config.train.checkpoint_every == 0 or done == total):
+        if folder is not None and (done % t.checkpoint_every == 0 or done == total):
             _save_checkpoint(folder, {**state, "net": net, "opt": opt, "step": np.int32(done)})
-        if log is not None and (done % max(1, config.train.steps // 20) == 0 or done == total):
-            log(f"step {done}/{config.train.steps}: mean objective {float(value):.4f} J")
+        if log is not None and (done % max(1, t.steps // 20) == 0 or done == total):
+            phase = "distillation" if k < t.distill_steps else "objective"
+            log(f"step {done}/{t.steps} ({phase}): mean objective {float(value):.4f} J")
     state.update(net=net, opt=opt, step=np.int32(max(start, total)))
+    state["distill_wall_s"] = float(distill["wall_s"]) if distill is not None else 0.0
     return state
+
+
+def _distillation(config: LearnConfig, folder: Path | None, log) -> dict[str, Any]:
+    """The distillation set as device arrays (moves, u), from the checkpoint when it holds it."""
+    path = None if folder is None else folder / CHECKPOINT / "distill.npz"
+    if path is not None and path.exists():
+        n, dt = config.train.distill_moves, np.dtype(config.dtype)
+        like = {
+            "start_deg": np.zeros((n, N), dt),
+            "end_deg": np.zeros((n, N), dt),
+            "t_final_s": np.zeros(n, dt),
+            "u": np.zeros((n, 2 * N), dt),
+            "objective_J": np.zeros(n, dt),
+            "wall_s": np.float64(0.0),
+        }
+        stored = load_state(path, like)
+    else:
+        stored = distillation_set(config, log)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_state(path, stored)
+    dtype = _jdtype(config)
+    moves = Move(*(jnp.asarray(stored[k], dtype) for k in ("start_deg", "end_deg", "t_final_s")))
+    return {"moves": moves, "u": jnp.asarray(stored["u"], dtype), "wall_s": stored["wall_s"]}
 
 
 # ---- per-move optima -------------------------------------------------------------------------
@@ -606,27 +883,44 @@ def optimize_moves(
     strict_iterations: int = 300,
     learning_rate: float = 0.02,
     penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+    initial: Array | None = None,
 ) -> dict[str, Array]:
     """Per-move optima of M moves ((M, 7), (M, 7), (M,)): batched multistart projected Adam.
 
     ``starts`` lanes per move, uniform in the box (unit coordinates), all M x starts lanes in one
     jitted computation: ``relaxed_iterations`` of projected Adam (step ``learning_rate`` of the
     box width, cosine decay) on the energy alone, then ``strict_iterations`` on the constrained
-    objective from there; gradients with ``evaluator``'s samples. The best lane of each move is
-    chosen by its constrained objective under ``final_evaluator`` (1201 samples). Returns B, C
-    (M, 7) and objective_J (M,).
+    objective from there; gradients with ``evaluator``'s samples. ``initial``: (M, k, 14) more
+    lanes (unit coordinates, u_B then u_C) that skip the relaxation (warm starts: the box
+    centre, a policy's output); their starting points also stay candidates. The best candidate
+    of each move is chosen by its constrained objective under ``final_evaluator`` (1201
+    samples). Returns B, C (M, 7), objective_J (M,), u (M, 14), the best candidate's unit
+    coordinates, and lane (M,), its index: the ``starts`` uniform lanes, then the k warm lanes
+    after their iterations, then the k warm starting points as they were.
     """
+    n_initial = 0 if initial is None else int(initial.shape[1])
+    if starts + n_initial < 1:
+        raise ValueError(f"optimize_moves needs starts >= 1 or initial lanes, got starts={starts}")
     solve = _solver(
         evaluator,
         final_evaluator,
         box,
         starts,
+        n_initial,
         relaxed_iterations,
         strict_iterations,
         learning_rate,
         penalty_weight_J,
     )
-    return solve(key, moves)
+    dtype = jnp.result_type(moves.start_deg)
+    if initial is None:
+        initial = jnp.zeros((moves.t_final_s.shape[0], 0, 2 * N), dtype)
+    return solve(key, moves, jnp.asarray(initial, dtype))
+
+
+def center_lanes(n_moves: int, dtype: Any = jnp.float32) -> Array:
+    """(n_moves, 1, 14) warm-start lanes at the box centre (where an untrained policy starts)."""
+    return jnp.full((n_moves, 1, 2 * N), 0.5, dtype)
 
 
 @functools.cache
@@ -635,11 +929,12 @@ def _solver(
     final_evaluator: Evaluator,
     box: str,
     starts: int,
+    n_initial: int,
     relaxed_iterations: int,
     strict_iterations: int,
     learning_rate: float,
     penalty_weight_J: float,
-) -> Callable[[Array, Move], dict[str, Array]]:
+) -> Callable[[Array, Move, Array], dict[str, Array]]:
     """The jitted batched multistart of :func:`optimize_moves` (compiled once per batch shape)."""
 
     def stage(u: Array, lanes: Move, n: int, relaxed: bool) -> Array:
@@ -660,21 +955,31 @@ def _solver(
         return jax.lax.scan(body, (u, tx.init(u)), None, length=n)[0][0]
 
     @jax.jit
-    def solve(key: Array, moves: Move) -> dict[str, Array]:
+    def solve(key: Array, moves: Move, initial: Array) -> dict[str, Array]:
         dtype = jnp.result_type(moves.start_deg)
         n_moves = moves.t_final_s.shape[0]
         lanes = Move(
             moves.start_deg[:, None, :], moves.end_deg[:, None, :], moves.t_final_s[:, None]
         )
         u = jax.random.uniform(key, (n_moves, starts, 2 * N), dtype)
-        u = stage(u, lanes, relaxed_iterations, relaxed=True)
+        u = jnp.concatenate([u, jnp.clip(initial, 0.0, 1.0)], axis=1)
+        relaxed = stage(u, lanes, relaxed_iterations, relaxed=True)
+        u = jnp.concatenate([relaxed[:, :starts], u[:, starts:]], axis=1)  # warm lanes skip it
         u = stage(u, lanes, strict_iterations, relaxed=False)
+        # the warm lanes' starting points stay candidates: never a weaker point than a warm start
+        u = jnp.concatenate([u, jnp.clip(initial, 0.0, 1.0)], axis=1)
         values = _lane_objectives(final_evaluator, u, lanes, box, penalty_weight_J)
         values = jnp.where(jnp.isfinite(values), values, jnp.inf)
         best = jnp.argmin(values, axis=1)
         u_best = jnp.take_along_axis(u, best[:, None, None], axis=1)[:, 0]
         B, C = box_coefficients(u_best[:, :N], u_best[:, N:], moves.t_final_s, box)
-        return {"B": B, "C": C, "objective_J": jnp.min(values, axis=1)}
+        return {
+            "B": B,
+            "C": C,
+            "objective_J": jnp.min(values, axis=1),
+            "u": u_best,
+            "lane": best,
+        }
 
     return solve
 
@@ -814,6 +1119,10 @@ def evaluate_heldout(
     if log:
         log(f"held-out: policy on {m} moves in {infer_report_s:.3g} s; per-move optima ...")
 
+    # warm lanes: the box centre and the policy's own output (so the optimum is at least a local
+    # refinement of the policy's trajectory, never a weaker point than it)
+    u_policy = jnp.concatenate(policy.units(net, moves), axis=-1)[:, None, :]
+    initial = jnp.concatenate([center_lanes(m, u_policy.dtype), u_policy], axis=1)
     t0 = time.perf_counter()
     best = optimize_moves(
         grad_ev,
@@ -821,6 +1130,7 @@ def evaluate_heldout(
         moves,
         _keys(config.seed)["optimum"],
         box=config.policy.box,
+        initial=initial,
         **_optimum_kwargs(config),
     )
     best = jax.block_until_ready(best)
@@ -850,13 +1160,23 @@ def evaluate_heldout(
         }
         for i in range(m)
     ]
+    lane = np.asarray(best["lane"])
+    h = config.heldout
+    p90 = float(np.percentile(gap[f_opt & f_pol], 90)) if (f_opt & f_pol).any() else None
     stats: dict[str, Any] = {
         "moves": m,
+        "optimum_lane_won": {
+            "uniform_start": int((lane < h.starts).sum()),
+            "box_centre": int(((lane == h.starts) | (lane == h.starts + 2)).sum()),
+            "policy_output_refined": int((lane == h.starts + 1).sum()),
+            "policy_output_as_is": int((lane == h.starts + 3).sum()),
+        },
         "optimum_feasible": int(f_opt.sum()),
         "policy_feasible": int(f_pol.sum()),
         "policy_feasible_where_optimum_feasible": int((f_pol & f_opt).sum()),
         "mean_gap_percent": _mean(gap[f_opt & f_pol]),
         "median_gap_percent": _median(gap[f_opt & f_pol]),
+        "p90_gap_percent": p90,
         "max_gap_percent": _max(gap[f_opt & f_pol]),
         "mean_gap_percent_where_optimum_feasible": _mean(gap[f_opt]),
         "mean_policy_energy_J": _mean(e_pol[f_opt & f_pol]),
@@ -1014,8 +1334,10 @@ def run_learn(
         "box": config.policy.box,
         "optimum_method": (
             "batched multistart projected Adam (studies.learn.optimize_moves): "
-            f"{config.heldout.starts} starts per move, {config.heldout.relaxed_iterations} "
-            f"relaxed + {config.heldout.strict_iterations} strict iterations"
+            f"{config.heldout.starts} uniform starts per move ({config.heldout.relaxed_iterations} "
+            f"relaxed + {config.heldout.strict_iterations} strict iterations) and two warm lanes "
+            f"(the box centre and the policy's output, {config.heldout.strict_iterations} strict "
+            "iterations), the best by its constrained objective at 1201 samples"
         ),
         "training": {
             "steps": int(state["step"]),
@@ -1023,6 +1345,9 @@ def run_learn(
             "first_mean_objective_J": float(state["loss_J"][0]),
             "wall_s": float(state["wall_s"][int(state["step"]) - 1]),
             "moves_seen": int(state["step"]) * config.train.batch_size,
+            "distill_moves": config.train.distill_moves,
+            "distill_steps": config.train.distill_steps,
+            "distill_targets_wall_s": state["distill_wall_s"],
         },
         "heldout": stats,
         "box_comparison": box_rows,
