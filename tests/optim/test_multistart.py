@@ -103,7 +103,10 @@ def test_fd_step_is_fmincons() -> None:
     fz = problem.eval_scaled(jnp.asarray(z)[None])
     g = np.asarray(multistart.fd_gradient(problem, jnp.asarray(z)[None], fz))[0]
     by_hand = np.array([(f_np(z + delta[i] * np.eye(D)[i]) - f_np(z)) / delta[i] for i in range(D)])
-    np.testing.assert_allclose(g, by_hand, rtol=1e-6, atol=1e-6)
+    # the two routes round f differently (XLA's einsum vs numpy's BLAS): a difference of f's
+    # rounding error, a few eps * |f|, divided by the step is allowed, no more
+    rounding = 8 * np.finfo(np.float64).eps * (abs(f_np(z)) + 1.0) / np.abs(delta)
+    assert np.all(np.abs(g - by_hand) <= rounding + 1e-6 * np.abs(by_hand)), (g - by_hand, rounding)
     # On a quadratic, forward differences are exact up to 0.5 * H_ii * delta_i.
     hess_z = a / np.outer(scale, scale)
     exact = (a @ (z / scale) + b) / scale
