@@ -120,7 +120,9 @@ def test_ten_moves_compile_once(ev, rng):
     jax.block_until_ready(moves)
     with count_compilations() as compiled:
         energies = [float(energy(B, C, m)) for m in moves]
-    assert compiled.count == 1, compiled
+    # One program for ten moves: compiled once, or loaded once from the persistent
+    # compilation cache that an earlier test in the same process filled.
+    assert compiled.count + compiled.cache_hits == 1, compiled
     assert len(set(energies)) == 10 and all(np.isfinite(energies))
 
 
