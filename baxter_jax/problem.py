@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -176,6 +177,54 @@ def check_box(box: tuple[Any, Any]) -> tuple[np.ndarray, np.ndarray]:
     return lower, upper
 
 
+# The objective functions of each evaluator, one pair per (penalty, chunk sizes): problems that
+# differ only in their box share them, so the optimizers' jitted steps (cached per problem
+# structure, with the box a traced input, see `optim.base.problem_jit`) compile once for all
+# such problems ('paper' and 'paper-t5', a strict problem's relaxation, boxes of one's own).
+_FUNCTIONS: weakref.WeakKeyDictionary[Evaluator, dict[tuple[Any, ...], tuple[Any, Any]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _objective_functions(
+    evaluator: Evaluator, formulation: Formulation, size: int, grad_size: int
+) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
+    """``fun`` and ``value_and_grad`` of :func:`make_problem` (cached per evaluator)."""
+    weight = formulation.penalty_weight_J if formulation.penalized else None
+    cached = _FUNCTIONS.setdefault(evaluator, {})
+    key = (weight, size, grad_size)
+    if key in cached:
+        return cached[key]
+    formulation = Formulation(
+        "strict" if formulation.penalized else "paper",
+        **({"penalty_weight_J": weight} if weight is not None else {}),
+    )
+
+    def single(x: Array, gradient: bool = False) -> Array:
+        return objective(evaluator, formulation, x, gradient=gradient)
+
+    def differentiated(x: Array) -> Array:
+        return single(x, gradient=True)
+
+    def fun(x: Array) -> Array:
+        return _chunked(lambda xs: (jax.vmap(single)(xs),), x, size, evaluator.mesh)[0]
+
+    if evaluator.grad_mode == "forward":  # jacfwd over the 14 variables: no stored residuals
+
+        def single_value_and_grad(x: Array) -> tuple[Array, Array]:
+            grad, value = jax.jacfwd(lambda y: (differentiated(y),) * 2, has_aux=True)(x)
+            return value, grad
+
+    else:
+        single_value_and_grad = jax.value_and_grad(differentiated)
+
+    def value_and_grad(x: Array) -> tuple[Array, Array]:
+        return _chunked(jax.vmap(single_value_and_grad), x, grad_size, evaluator.mesh)
+
+    cached[key] = fun, value_and_grad
+    return fun, value_and_grad
+
+
 def make_problem(
     preset: str | Formulation = "paper",
     evaluator: Evaluator | None = None,
@@ -215,27 +264,7 @@ def make_problem(
     size = int(chunk_size or evaluator.chunk_size)
     grad_size = int(grad_chunk_size or evaluator.grad_chunk_size)
 
-    def single(x: Array, gradient: bool = False) -> Array:
-        return objective(evaluator, formulation, x, gradient=gradient)
-
-    def differentiated(x: Array) -> Array:
-        return single(x, gradient=True)
-
-    def fun(x: Array) -> Array:
-        return _chunked(lambda xs: (jax.vmap(single)(xs),), x, size, evaluator.mesh)[0]
-
-    if evaluator.grad_mode == "forward":  # jacfwd over the 14 variables: no stored residuals
-
-        def single_value_and_grad(x: Array) -> tuple[Array, Array]:
-            grad, value = jax.jacfwd(lambda y: (differentiated(y),) * 2, has_aux=True)(x)
-            return value, grad
-
-    else:
-        single_value_and_grad = jax.value_and_grad(differentiated)
-
-    def value_and_grad(x: Array) -> tuple[Array, Array]:
-        return _chunked(jax.vmap(single_value_and_grad), x, grad_size, evaluator.mesh)
-
+    fun, value_and_grad = _objective_functions(evaluator, formulation, size, grad_size)
     lower, upper = formulation.bounds() if box is None else check_box(box)
     relaxation = None
     if formulation.penalized:  # the same box without the penalty: the energy alone ('paper')

@@ -41,6 +41,7 @@ C*1e2); the objective always receives original variables ``x = z / scale``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import inspect
@@ -183,6 +184,50 @@ def by_phase(
     )
 
 
+class _Structure:
+    """A problem without its box: the static part of a jitted optimizer function's key.
+
+    Problems equal in everything but their bounds (the same ``fun`` and ``value_and_grad``
+    objects, scale, dtype, options and relaxation functions) share one compiled program; the
+    box goes in as traced scaled bounds (:func:`problem_jit`).
+    """
+
+    def __init__(self, problem: BoxProblem) -> None:
+        self.problem = problem
+        relaxed = problem.relaxation
+        options = problem.compiler_options
+        self._key = (
+            problem.fun,
+            problem.value_and_grad,
+            problem.scale.tobytes(),
+            problem.names,
+            problem.dtype,
+            tuple(sorted(options.items())) if options else (),
+            None if relaxed is None else (relaxed.fun, relaxed.value_and_grad, relaxed.dtype),
+        )
+
+    def __hash__(self) -> int:
+        return hash(self._key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Structure) and self._key == other._key
+
+    def with_bounds(self, bounds: tuple[jax.Array, jax.Array]) -> BoxProblem:
+        """The problem with traced scaled bounds (its numpy ``lower``/``upper`` are removed, so a
+        traced use of them fails loudly instead of baking in another problem's box)."""
+
+        def rebuilt(problem: BoxProblem, relaxation: BoxProblem | None) -> BoxProblem:
+            new = copy.copy(problem)
+            object.__setattr__(new, "lower", None)
+            object.__setattr__(new, "upper", None)
+            object.__setattr__(new, "relaxation", relaxation)
+            object.__setattr__(new, "_traced_bounds", bounds)
+            return new
+
+        relaxed = self.problem.relaxation
+        return rebuilt(self.problem, None if relaxed is None else rebuilt(relaxed, None))
+
+
 def problem_jit(
     fun: Callable[..., Any] | None = None, *, static_argnames: Sequence[str] = ("problem", "config")
 ) -> Any:
@@ -191,23 +236,36 @@ def problem_jit(
     ``jax.jit`` fixes compiler options when it wraps a function, while a module-level step serves
     many problems; so one jitted version is kept per distinct ``problem.compiler_options``. Use as
     ``@problem_jit`` or ``@problem_jit(static_argnames=("problem",))``; ``problem`` may be passed
-    by position or by keyword.
+    by position or by keyword. A static ``problem`` is static without its box: its scaled bounds
+    are a traced input, so problems that differ only in their box (the study's 'paper' and
+    'paper-t5' presets) compile once.
     """
     if fun is None:
         return partial(problem_jit, static_argnames=static_argnames)
     signature = inspect.signature(fun)
+    traced_box = "problem" in static_argnames
+
+    def with_box(*args: Any, _box: Any = None, **kwargs: Any) -> Any:
+        if traced_box:
+            kwargs["problem"] = kwargs["problem"].with_bounds(_box)
+        return fun(*args, **kwargs)
+
     jitted: dict[tuple[tuple[str, Any], ...], Callable[..., Any]] = {}
 
     @functools.wraps(fun)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        bound = signature.bind(*args, **kwargs)
-        options = bound.arguments["problem"].compiler_options
+        arguments = signature.bind(*args, **kwargs).arguments
+        problem = arguments["problem"]
+        options = problem.compiler_options
         key = tuple(sorted(options.items())) if options else ()
         if key not in jitted:
             jitted[key] = jax.jit(
-                fun, static_argnames=tuple(static_argnames), compiler_options=dict(key) or None
+                with_box, static_argnames=tuple(static_argnames), compiler_options=dict(key) or None
             )
-        return jitted[key](*bound.args, **bound.kwargs)
+        if traced_box:
+            arguments["problem"] = _Structure(problem)
+            arguments["_box"] = problem.scaled_bounds()
+        return jitted[key](**arguments)
 
     return wrapper
 
@@ -354,7 +412,7 @@ class BoxProblem:
     @property
     def dim(self) -> int:
         """Number of variables d."""
-        return int(self.lower.size)
+        return int(self.scale.size)
 
     @property
     def float_dtype(self) -> Any:
@@ -363,6 +421,9 @@ class BoxProblem:
 
     def scaled_bounds(self) -> tuple[jax.Array, jax.Array]:
         """(d,) lower and upper bounds in scaled variables, in :attr:`float_dtype`."""
+        traced = getattr(self, "_traced_bounds", None)
+        if traced is not None:  # inside a jitted optimizer function (see problem_jit)
+            return traced
         dt = self.float_dtype
         return (jnp.asarray(self.lower * self.scale, dt), jnp.asarray(self.upper * self.scale, dt))
 
