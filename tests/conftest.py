@@ -1,10 +1,31 @@
-"""Test-wide setup: float64 JAX (exactness claims are float64; float32 paths cast explicitly)."""
+"""Test-wide setup: float64 JAX (exactness claims are float64; float32 paths cast explicitly),
+and one persistent compilation cache for the whole session.
 
-import jax
+The suite compiles the same XLA programs many times over: every test that builds its own
+`Evaluator` or problem, both pytest-xdist workers and the subprocesses of the CLI, fault and
+sharding tests trace afresh. One JAX compilation cache, in a new temporary folder per session
+(so no run ever reads a program from an earlier one), shared through the environment by the
+workers (started after this module is imported by the controller) and every subprocess, turns the
+repeats into cache reads. Tests that count compilations count cache hits apart
+(`baxter_jax.util.compilation`); the CLI's own cache variable points at the same folder.
+"""
+
+import os
+import tempfile
+
+if "BAXTER_JAX_TEST_CACHE" not in os.environ:  # the controller, or a run without xdist
+    os.environ["BAXTER_JAX_TEST_CACHE"] = tempfile.mkdtemp(prefix="baxter-jax-tests-jax-cache-")
+for _name in ("BAXTER_JAX_CACHE", "JAX_COMPILATION_CACHE_DIR"):
+    os.environ[_name] = os.environ["BAXTER_JAX_TEST_CACHE"]
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+
+import jax  # after the cache's environment
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", os.environ["BAXTER_JAX_TEST_CACHE"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def rel_err(x, ref) -> float:

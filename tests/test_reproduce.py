@@ -147,9 +147,11 @@ def test_every_stage_ran_and_the_folder_is_complete(tiny_run, tiny):
     out, results = tiny_run
     assert list(results["stages"]) == list(reproduce.STAGES)
     assert all(s["status"] == "done" for s in results["stages"].values())
-    # each stage's XLA compilations counted (a fresh run's optimizers compile their programs)
+    # each stage's XLA compilations counted (a fresh run's optimizers compile their programs, or
+    # read them from the session's persistent cache where another test compiled them first)
     assert all(s["compilations"] >= 0 and s["compile_s"] >= 0 for s in results["stages"].values())
-    assert results["stages"]["optimize"]["compilations"] > 0
+    optimize = results["stages"]["optimize"]
+    assert optimize["compilations"] + optimize["cache_hits"] > 0
     assert json.loads((out / "results.json").read_text()) == json.loads(json.dumps(results))
     assert ex.load(out / "config.toml") == tiny
     prov = results["provenance"]
