@@ -11,9 +11,11 @@ repeats into cache reads. Tests that count compilations count cache hits apart
 """
 
 import os
+import shutil
 import tempfile
 
-if "BAXTER_JAX_TEST_CACHE" not in os.environ:  # the controller, or a run without xdist
+_OWN_CACHE = "BAXTER_JAX_TEST_CACHE" not in os.environ  # the controller, or a run without xdist
+if _OWN_CACHE:
     os.environ["BAXTER_JAX_TEST_CACHE"] = tempfile.mkdtemp(prefix="baxter-jax-tests-jax-cache-")
 for _name in ("BAXTER_JAX_CACHE", "JAX_COMPILATION_CACHE_DIR"):
     os.environ[_name] = os.environ["BAXTER_JAX_TEST_CACHE"]
@@ -26,6 +28,11 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["BAXTER_JAX_TEST_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE:  # the process that made the session's cache removes it
+        shutil.rmtree(os.environ["BAXTER_JAX_TEST_CACHE"], ignore_errors=True)
 
 
 def rel_err(x, ref) -> float:

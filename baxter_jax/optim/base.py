@@ -8,7 +8,8 @@ Every optimizer module (:mod:`.ga`, :mod:`.cmaes`, :mod:`.multistart`) is an :cl
 * ``init(key, problem, config) -> State``: not necessarily jit-able (it may use host-side
   quasi-random numbers), evaluates the initial population / trial points;
 * ``step(state, problem, config) -> State``: one generation or a fixed block of iterations,
-  jitted (compiled once per problem and per "structural" config; the hyperparameters listed in
+  jitted (compiled once per problem structure, i.e. everything but the box, which is a traced
+  input, and per "structural" config; the hyperparameters listed in
   the module's ``DYNAMIC`` are passed as traced scalars, so changing them does not recompile);
   a stopped state is returned unchanged; ``step`` may itself be called inside ``jax.jit``;
 * ``result(state, problem, config) -> Result``: host-side summary in the ORIGINAL variables;
@@ -272,7 +273,8 @@ def problem_jit(
 
 @problem_jit(static_argnames=("problem",))
 def evaluate_scaled(z: jax.Array, problem: BoxProblem) -> jax.Array:
-    """Jitted :meth:`BoxProblem.eval_scaled` (compiled once per problem and batch shape)."""
+    """Jitted :meth:`BoxProblem.eval_scaled` (compiled once per problem structure and batch
+    shape)."""
     return problem.eval_scaled(z)
 
 
@@ -336,7 +338,9 @@ class BoxProblem:
             the JAX default float dtype. Give the objective's dtype so that a float32 problem
             runs the same (bit for bit) whether or not ``jax_enable_x64`` is on.
 
-    Hashing is by identity, so a problem can be a static argument of ``jax.jit``.
+    Hashing is by identity, so a problem can be a static argument of ``jax.jit``; the
+    optimizers' own jitted functions (:func:`problem_jit`) key it by its structure instead and
+    take its box as a traced input.
     """
 
     lower: np.ndarray

@@ -79,3 +79,42 @@ def test_block_stops_at_the_evaluation_cap_and_at_a_callback() -> None:
     assert _bytes(stopped.state) == _bytes(state)
     with pytest.raises(ValueError, match="block_steps must be an integer"):
         run(mod, key, problem, cfg, max_steps=2, block_steps=0)
+
+
+def _sphere(lower: np.ndarray, upper: np.ndarray):
+    """A sphere centred at 6.5 in every variable (a new function object each call), on a box."""
+    import jax.numpy as jnp
+
+    from baxter_jax.optim import BoxProblem
+
+    return BoxProblem(lower, upper, lambda x: jnp.sum((x - 6.5) ** 2, axis=-1))
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_a_new_box_reuses_the_programs_and_is_the_one_used(name):
+    """Two problems that differ only in their box share every compiled optimizer program (the box
+    is a traced input), and the second run is bitwise the run of the same objective compiled
+    afresh: its points lie in its own box, not in the first one's."""
+    import dataclasses
+
+    from baxter_jax.util.compilation import count_compilations
+
+    module, _, config, steps = CASES[name]
+    config = dataclasses.replace(config, relaxed_fraction=0.0) if name == "cmaes" else config
+    lo = np.zeros(3)
+    first = _sphere(lo, lo + 1.0)
+    second = dataclasses.replace(first, lower=lo + 5.0, upper=lo + 7.0)  # the same fun
+    fresh = _sphere(lo + 5.0, lo + 7.0)  # another function object: compiled for itself
+    key = jax.random.PRNGKey(4)
+    run(module, key, first, config, max_steps=steps, block_steps=8)
+    with count_compilations() as compiled:
+        shared = run(module, key, second, config, max_steps=steps, block_steps=8)
+    assert compiled.count == 0, compiled  # every program of `first` served
+    alone = run(module, key, fresh, config, max_steps=steps, block_steps=8)
+    np.testing.assert_array_equal(shared.result.x, alone.result.x)
+    assert shared.result.fun == alone.result.fun
+    assert np.all(shared.result.x >= 5.0) and np.all(shared.result.x <= 7.0)
+    assert shared.result.fun < 1e-2  # near the centre, inside the second box
+    leaves = zip(jax.tree_util.tree_leaves(shared.state), jax.tree_util.tree_leaves(alone.state))
+    for a, b in leaves:
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
