@@ -324,29 +324,63 @@ def test_progress_bar_lines():
     )
 
 
+# Runs of every optimizer on a float32 problem with a relaxation (an analytic objective whose
+# constants take the points' dtype), and the GA through optimize() on the float32 energy: the
+# same code in this process (jax_enable_x64 on) and in a subprocess (off).
+FLOAT32_RUNS = f"""
+import dataclasses
+import jax, jax.numpy as jnp, numpy as np
+from baxter_jax.optim import BoxProblem, cmaes, ga, multistart, run
+from baxter_jax.studies.common import evaluator_for
+from baxter_jax.studies.optimization import optimize
+
+def sphere(centre):
+    return lambda x: jnp.sum((x - jnp.asarray(centre, x.dtype)) ** 2, axis=-1)
+
+lower, upper, scale = np.zeros(4), np.array([1.0, 2.0, 3.0, 4.0]), np.array([1e2, 1.0, 1.0, 1e-1])
+box = dict(scale=scale, dtype="float32")
+relaxed = BoxProblem(lower, upper, sphere([0.3, 0.1, 2.9, 1.7]), **box)
+problem = BoxProblem(lower, upper, sphere([0.7, 0.4, 2.1, 3.3]), relaxation=relaxed, **box)
+configs = {{
+    "ga": (ga, ga.Config(population_size=16, n_subpopulations=2, migration_interval=2), 6),
+    "cmaes": (cmaes, cmaes.Config(population_size=8, max_generations=10, relaxed_fraction=0.5), 10),
+    "multistart": (
+        multistart,
+        multistart.Config(n_starts=2, n_sobol=8, n_uniform=8, max_iterations=12,
+                          relaxed_fraction=0.5, iterations_per_step=2),
+        6,
+    ),
+}}
+out = {{}}
+for name, (module, config, steps) in configs.items():
+    res = run(module, jax.random.PRNGKey(3), problem, config, max_steps=steps, block_steps=4)
+    out[name] = [res.result.x.tolist(), float(res.result.fun), int(res.result.n_fev),
+                 np.asarray(res.history["best_f"]).tolist()]
+ev = evaluator_for(backend={FAST!r}, dtype="float32", n_samples={SAMPLES})
+options, budget = {SMALL["ga"]!r}
+r = optimize("ga", "strict", 3, budget, options=options, evaluator=ev, progress=False)
+out["ga-energy"] = [r["best_energy_J"], r["B"], r["C"], r["evaluations"]]
+"""
+
+
 def test_float32_runs_do_not_depend_on_x64():
     """A float32 run gives the same numbers, bit for bit, with jax_enable_x64 on (this session, as
     in `reproduce`) and off (a subprocess, as in `baxter-jax optimize`): the optimizers' state,
-    draws and hyperparameters take the problem's dtype."""
-    code = f"""
-import json, sys
-from baxter_jax.studies.common import evaluator_for
-from baxter_jax.studies.optimization import optimize
-small = json.loads(sys.argv[1])
-ev = evaluator_for(backend={FAST!r}, dtype="float32", n_samples={SAMPLES})
-out = {{m: optimize(m, "strict", 3, b, options=o, evaluator=ev, progress=False)
-        for m, (o, b) in small.items()}}
-print(json.dumps({{m: [r["best_energy_J"], r["B"], r["C"], r["evaluations"]] for m, r in out.items()}}))
-"""
-    proc = subprocess.run(
-        [sys.executable, "-c", code, json.dumps(SMALL)], capture_output=True, text=True, check=False
-    )
+    draws and hyperparameters take the problem's dtype (every optimizer, across the relaxation
+    restart), and so does the study's path through optimize() on the energy."""
+    code = FLOAT32_RUNS + "import json; print(json.dumps(out))\n"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
     without_x64 = json.loads(proc.stdout.strip().splitlines()[-1])
-    ev32 = evaluator_for(backend=FAST, dtype="float32", n_samples=SAMPLES)
-    for method, (options, budget) in SMALL.items():
-        r = optimize(method, "strict", 3, budget, options=options, evaluator=ev32, progress=False)
-        assert [r["best_energy_J"], r["B"], r["C"], r["evaluations"]] == without_x64[method], method
+    scope: dict = {}
+    exec(FLOAT32_RUNS, scope)  # noqa: S102 (the subprocess's code, run here with x64 on)
+    with_x64 = json.loads(json.dumps(scope["out"]))
+    assert set(with_x64) == {"ga", "cmaes", "multistart", "ga-energy"}
+    for name in ("cmaes", "multistart"):  # the relaxation ran first, then the problem itself
+        best = with_x64[name][3]
+        assert best[0] == float("inf") and np.isfinite(best[-1]), (name, best)
+    for name in with_x64:
+        assert with_x64[name] == without_x64[name], name
 
 
 def test_a_custom_move_and_box_with_a_reference(tmp_path):
