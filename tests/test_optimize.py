@@ -168,7 +168,7 @@ def strict_relaxed(ev, monkeypatch):
     problem = make_problem(formulation, ev)
     if problem.relaxation is None:
         problem = dataclasses.replace(problem, relaxation=make_problem("paper", ev))
-    monkeypatch.setitem(runner._PROBLEMS, (id(ev), formulation), (ev, problem))
+    monkeypatch.setitem(runner._PROBLEMS, (id(ev), formulation, None), (ev, problem))
     return problem
 
 
