@@ -189,16 +189,14 @@ _FUNCTIONS: weakref.WeakKeyDictionary[Evaluator, dict[tuple[Any, ...], tuple[Any
 def _objective_functions(
     evaluator: Evaluator, formulation: Formulation, size: int, grad_size: int
 ) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
-    """``fun`` and ``value_and_grad`` of :func:`make_problem` (cached per evaluator)."""
+    """``fun`` and ``value_and_grad`` of :func:`make_problem` (cached per evaluator). The
+    objective reads only whether the formulation penalizes and its weight, so formulations equal
+    in those share one pair."""
     weight = formulation.penalty_weight_J if formulation.penalized else None
     cached = _FUNCTIONS.setdefault(evaluator, {})
     key = (weight, size, grad_size)
     if key in cached:
         return cached[key]
-    formulation = Formulation(
-        "strict" if formulation.penalized else "paper",
-        **({"penalty_weight_J": weight} if weight is not None else {}),
-    )
 
     def single(x: Array, gradient: bool = False) -> Array:
         return objective(evaluator, formulation, x, gradient=gradient)

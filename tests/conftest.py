@@ -19,7 +19,8 @@ if _OWN_CACHE:
     os.environ["BAXTER_JAX_TEST_CACHE"] = tempfile.mkdtemp(prefix="baxter-jax-tests-jax-cache-")
 for _name in ("BAXTER_JAX_CACHE", "JAX_COMPILATION_CACHE_DIR"):
     os.environ[_name] = os.environ["BAXTER_JAX_TEST_CACHE"]
-os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+_MIN_COMPILE_S = 0.5  # programs that compile faster are not worth a file
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(_MIN_COMPILE_S)
 
 import jax  # after the cache's environment
 import numpy as np
@@ -27,7 +28,7 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["BAXTER_JAX_TEST_CACHE"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", _MIN_COMPILE_S)
 
 
 def pytest_unconfigure(config):

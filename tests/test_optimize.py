@@ -328,7 +328,6 @@ def test_progress_bar_lines():
 # constants take the points' dtype), and the GA through optimize() on the float32 energy: the
 # same code in this process (jax_enable_x64 on) and in a subprocess (off).
 FLOAT32_RUNS = f"""
-import dataclasses
 import jax, jax.numpy as jnp, numpy as np
 from baxter_jax.optim import BoxProblem, cmaes, ga, multistart, run
 from baxter_jax.studies.common import evaluator_for

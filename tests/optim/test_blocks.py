@@ -3,13 +3,17 @@ per dispatch, for every method, whatever K and however the blocks are cut."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from optim_problems import cut_sphere_relaxed, rastrigin, sphere_in
 
-from baxter_jax.optim import cmaes, ga, multistart, run
+from baxter_jax.optim import BoxProblem, cmaes, ga, multistart, run
 from baxter_jax.optim.base import host_metrics
+from baxter_jax.util.compilation import count_compilations
 
 # (module, problem factory, config, steps): GA and CMA-ES (this one across its relaxation
 # restart at step 16) stop on max_steps, the multistart on its own criterion.
@@ -83,10 +87,6 @@ def test_block_stops_at_the_evaluation_cap_and_at_a_callback() -> None:
 
 def _sphere(lower: np.ndarray, upper: np.ndarray):
     """A sphere centred at 6.5 in every variable (a new function object each call), on a box."""
-    import jax.numpy as jnp
-
-    from baxter_jax.optim import BoxProblem
-
     return BoxProblem(lower, upper, lambda x: jnp.sum((x - 6.5) ** 2, axis=-1))
 
 
@@ -95,10 +95,6 @@ def test_a_new_box_reuses_the_programs_and_is_the_one_used(name):
     """Two problems that differ only in their box share every compiled optimizer program (the box
     is a traced input), and the second run is bitwise the run of the same objective compiled
     afresh: its points lie in its own box, not in the first one's."""
-    import dataclasses
-
-    from baxter_jax.util.compilation import count_compilations
-
     module, _, config, steps = CASES[name]
     config = dataclasses.replace(config, relaxed_fraction=0.0) if name == "cmaes" else config
     lo = np.zeros(3)
