@@ -44,6 +44,7 @@ def _record(kind: str, data: dict, out: str | None) -> None:
 
 def reproduce(args: argparse.Namespace) -> None:
     cache = args.cache or tempfile.mkdtemp(prefix="baxter-jax-cache-")
+    cache_was_empty = not any(Path(cache).glob("**/*")) if Path(cache).is_dir() else True
     os.environ["BAXTER_JAX_CACHE"] = cache
     import jax
 
@@ -85,7 +86,7 @@ def reproduce(args: argparse.Namespace) -> None:
             "reproduce_command": ["baxter-jax", *command],
             "quick": bool(args.quick),
             "cache": cache,
-            "cache_was_empty": args.cache is None,
+            "cache_was_empty": cache_was_empty,
             "backend": jax.default_backend(),
             "stages": stages,
             "run_wall_s": round(wall, 3),

@@ -169,6 +169,23 @@ def test_samples_beyond_memory_are_refused_before_work(capsys):
     assert code == 2 and "GB of device memory" in err
 
 
+@pytest.mark.parametrize(
+    "backend, gradient, measured_GB",
+    [("rnea", True, 8.8), ("rnea", False, 2.1), ("mjx", True, 10.47), ("mjx", False, 9.4)],
+)
+def test_the_studys_settings_fit_an_h100(monkeypatch, backend, gradient, measured_GB):
+    """The memory estimate at a GPU's default chunks against the peaks measured on one H100
+    (energy.default_chunk_size's docstring): at least the measured peak, and within the 63.8 GB
+    that XLA gives itself on an H100 (the estimate once refused reproduce there: 83.6 GB)."""
+    from baxter_jax.studies import common
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    need = common.estimated_memory_bytes(backend, params.N_SAMPLES, gradient) / 1e9
+    assert measured_GB <= need <= 63.8, need
+    if gradient or backend != "rnea":  # rnea's energy loop keeps 64 samples live at any length
+        assert common.estimated_memory_bytes(backend, 10**8, gradient) / 1e9 > 80
+
+
 def test_sigint_during_optimize_prints_the_resume_command(capsys, tmp_path, monkeypatch):
     import baxter_jax.cli.optimize as cli_optimize
 

@@ -103,21 +103,29 @@ def largest_angle_step_deg(evaluator: Evaluator, B, C) -> np.ndarray:
 
 
 # Device memory per live (candidate, time sample) point, measured on one H100 at the default
-# chunk sizes (energy.default_chunk_size): MJX energy 2.3 GB for 1024 x 1201 points (1.9 kB), its
-# reverse-mode gradient 10.5 GB (8.5 kB); the other backends need less.
-BYTES_PER_POINT = {"energy": 2_000, "gradient": 8_500}
+# chunk sizes (energy.default_chunk_size): MJX energy 9.4 GB for 4096 x 1201 points (1.9 kB), its
+# reverse-mode gradient 10.47 GB for 1024 x 1201 (8.5 kB); rnea's vectorized reverse-mode gradient 8.8 GB for
+# 8192 x 1201 points (0.9 kB), its time-loop energy 2.1 GB for 131072 x 64 (0.26 kB); the
+# rnea-pallas kernels keep a candidate per lane and nothing per sample (1 byte is generous). The
+# other backends are held to MJX's numbers, the most any backend was seen to need.
+BYTES_PER_POINT = {
+    "mjx": {"energy": 2_000, "gradient": 8_600},
+    "rnea": {"energy": 2_000, "gradient": 1_000},
+    "rnea-pallas": {"energy": 1, "gradient": 1},
+}
 
 
 def estimated_memory_bytes(backend: str, n_samples: int, gradient: bool = False) -> int:
     """Upper estimate of the device memory (bytes) one chunk of an Evaluator of these settings
     needs (default chunk sizes and time blocks of the device; ``gradient``: value+gradient too)."""
+    per_point = BYTES_PER_POINT.get(backend, BYTES_PER_POINT["mjx"])
     block = min(default_time_block(backend, n_samples), n_samples)
     looped = block < n_samples
     chunk = default_chunk_size(backend, looped=looped)
-    need = chunk * block * BYTES_PER_POINT["energy"]
+    need = chunk * block * per_point["energy"]
     if gradient:
         grad = default_chunk_size(backend, gradient=True) * n_samples
-        need = max(need, grad * BYTES_PER_POINT["gradient"])
+        need = max(need, grad * per_point["gradient"])
     return int(need)
 
 
