@@ -52,7 +52,7 @@ import math
 import os
 import time
 import zipfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from functools import partial
 from typing import Any, ClassVar, Protocol, Self, TypeVar
 
@@ -75,6 +75,7 @@ __all__ = [
     "from_dict",
     "load_state",
     "problem_jit",
+    "program_key",
     "pytree_dataclass",
     "read_checkpoint",
     "reflect_into_box",
@@ -227,6 +228,11 @@ class _Structure:
 
         relaxed = self.problem.relaxation
         return rebuilt(self.problem, None if relaxed is None else rebuilt(relaxed, None))
+
+
+def program_key(problem: BoxProblem) -> Hashable:
+    """Equal for problems that share every compiled optimizer program (all but the box)."""
+    return _Structure(problem)
 
 
 def problem_jit(

@@ -33,6 +33,7 @@ import dataclasses
 import json
 import os
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -58,6 +59,7 @@ from baxter_jax.util.io import (
     write_json_atomic,
     write_text_atomic,
 )
+from baxter_jax.util.parallel import run_grouped
 from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["STAGES", "run_experiment"]
@@ -144,31 +146,43 @@ def _pick_best(runs: list[dict[str, Any]], strict: bool) -> dict[str, Any]:
 
 
 def _optimize(run: _Run) -> None:
-    from baxter_jax.studies.optimization import optimize
+    from baxter_jax.studies.optimization import optimize, program_group
 
     cfg = run.experiment.optimize
     units = [(p, m, s) for p in cfg.presets for m in cfg.methods for s in cfg.seeds]
     done = run.results.setdefault("optimize_runs", {})
     bar = run.bar("optimize", len(units))
-    for i, (preset, method, seed) in enumerate(units):
-        key = f"{preset}/{method}/seed{seed}"
+    lock = threading.Lock()
+    finished = [0]
+
+    def key_of(unit: tuple[str, str, int]) -> str:
+        preset, method, seed = unit
+        return f"{preset}/{method}/seed{seed}"
+
+    def show(key: str) -> None:  # under the lock
+        finished[0] += 1
+        if bar is not None:
+            r = done[key]
+            bar.update(finished[0], f"{key}: {r['energy_J']:.4f} J in {r['wall_s']:.1f} s")
+
+    def one(unit: tuple[str, str, int]) -> None:
+        preset, method, seed = unit
+        key = key_of(unit)
         folder = run.out / "optimize" / preset / method / f"seed{seed}"
-        if key not in done:
-            kwargs = (
-                {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
-            )
-            best = optimize(
-                method,
-                preset,
-                seed,
-                cfg.budget,
-                options=dict(getattr(cfg, method)),
-                evaluator=run.evaluator,
-                penalty_weight_J=cfg.penalty_weight_J,
-                progress=False,
-                **kwargs,
-            )
-            rec = run.record(best["B"], best["C"], key)
+        kwargs = {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
+        best = optimize(
+            method,
+            preset,
+            seed,
+            cfg.budget,
+            options=dict(getattr(cfg, method)),
+            evaluator=run.evaluator,
+            penalty_weight_J=cfg.penalty_weight_J,
+            progress=False,
+            **kwargs,
+        )
+        rec = run.record(best["B"], best["C"], key)
+        with lock:
             done[key] = {
                 "preset": preset,
                 "method": method,
@@ -188,9 +202,18 @@ def _optimize(run: _Run) -> None:
                 "folder": str(folder.relative_to(run.out)),
             }
             run.save()
-        if bar is not None:
-            r = done[key]
-            bar.update(i + 1, f"{key}: {r['energy_J']:.4f} J in {r['wall_s']:.1f} s")
+            show(key)
+
+    for unit in units:
+        if key_of(unit) in done:
+            show(key_of(unit))
+    todo = [u for u in units if key_of(u) not in done]
+    # Runs that share compiled programs run one after another; the others side by side.
+    groups = {u: program_group(u[1], u[0], run.evaluator, cfg.penalty_weight_J) for u in todo}
+    run_grouped(todo, groups.__getitem__, one)
+    ordered = {key_of(u): done[key_of(u)] for u in units}  # the config's order, as one at a time
+    done.clear()
+    done.update(ordered)
     if bar is not None:
         bar.close()
     summary: dict[str, Any] = {}
@@ -297,6 +320,9 @@ def _stepsize(run: _Run) -> None:
 
     cfg = run.experiment.stepsize
     done = run.results.setdefault("stepsize", {})
+    todo = [p for p in cfg.presets if p not in done]
+    config = st.stepsize_config(cfg.n_starts, cfg.max_iterations, dict(cfg.options))
+    compiled = st.compile_solvers(todo, run.evaluator64, config, cfg.seed) if todo else {}
     bar = run.bar("stepsize", len(cfg.presets))
     for i, preset in enumerate(cfg.presets):
         if preset not in done:
@@ -308,6 +334,7 @@ def _stepsize(run: _Run) -> None:
                 max_iterations=cfg.max_iterations,
                 evaluator=run.evaluator64,
                 options=dict(cfg.options),
+                compile_s=compiled[preset],
             )
             folder = run.out / "stepsize" / preset
             st.write_outputs(

@@ -947,26 +947,31 @@ def identification_study(
     """
     import time
 
+    from baxter_jax.util.parallel import run_grouped
+
     log = log or (lambda text: None)
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    identified = identify(
-        families,
-        n_samples=n_samples,
-        n_starts=n_starts,
-        n_iterations=n_iterations,
-        seed=seed,
-        weights=weights,
-    )
-    records = [r.to_dict() for r in identified]
-    timings["identify_s"] = time.perf_counter() - t0
-    log(f"identify: {len(records)} families in {timings['identify_s']:.1f} s")
-    ours = ours_summary(n_samples)
-    sensitivity = None
-    if sobol_n > 0:
+
+    def families_part() -> list[dict[str, Any]]:
+        t0 = time.perf_counter()
+        identified = identify(
+            families,
+            n_samples=n_samples,
+            n_starts=n_starts,
+            n_iterations=n_iterations,
+            seed=seed,
+            weights=weights,
+        )
+        timings["identify_s"] = time.perf_counter() - t0
+        log(f"identify: {len(identified)} families in {timings['identify_s']:.1f} s")
+        return [r.to_dict() for r in identified]
+
+    def sensitivity_part() -> dict[str, Any] | None:
+        if sobol_n <= 0:
+            return None
         t1 = time.perf_counter()
         local = local_sensitivity(n_samples)
-        sensitivity = {
+        out = {
             "ranges": RANGES,
             "local": {
                 k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in local.items()
@@ -975,12 +980,22 @@ def identification_study(
         }
         timings["sensitivity_s"] = time.perf_counter() - t1
         log(f"identify: sensitivity to the model in {timings['sensitivity_s']:.1f} s")
+        return out
+
+    # Independent parts with programs of their own run side by side (util/parallel.py).
+    records, sensitivity = run_grouped(
+        [families_part, sensitivity_part], lambda part: part, lambda part: part()
+    )
+    ours = ours_summary(n_samples)
     results = None
     if headline:
         t2 = time.perf_counter()
-        results = {
-            name: headline_in_model(
-                model,
+        models = list(headline_models(records).items())
+        runs = run_grouped(
+            models,
+            lambda named: named[0],  # each model's evaluator compiles programs of its own
+            lambda named: headline_in_model(
+                named[1],
                 budget=headline_budget,
                 options=headline_options,
                 dtype=headline_dtype,
@@ -988,9 +1003,9 @@ def identification_study(
                 seeds=(seed,),
                 n_samples=n_samples,
                 sobol_n=headline_sobol_n,
-            )
-            for name, model in headline_models(records).items()
-        }
+            ),
+        )
+        results = {name: run for (name, _), run in zip(models, runs, strict=True)}
         timings["headline_s"] = time.perf_counter() - t2
         log(f"identify: headline results in {len(results)} models in {timings['headline_s']:.1f} s")
     return {
@@ -1020,7 +1035,9 @@ def identification_study(
             "headline_presets": list(headline_presets),
             "headline_sobol_n": headline_sobol_n,
         },
-        "timings_s": timings,
+        "timings_s": {
+            k: timings[k] for k in ("identify_s", "sensitivity_s", "headline_s") if k in timings
+        },
     }
 
 

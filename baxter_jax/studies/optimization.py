@@ -50,6 +50,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Hashable
 from typing import Any
 
 import jax
@@ -72,7 +73,14 @@ from baxter_jax.util.info import run_info
 from baxter_jax.util.io import claim_results_dir, read_run, write_json_atomic, write_text_atomic
 from baxter_jax.util.progress import ProgressBar
 
-__all__ = ["DEFAULT_BLOCK_STEPS", "DEFAULT_OPTIONS", "METHODS", "optimize", "optimizer_config"]
+__all__ = [
+    "DEFAULT_BLOCK_STEPS",
+    "DEFAULT_OPTIONS",
+    "METHODS",
+    "optimize",
+    "optimizer_config",
+    "program_group",
+]
 
 METHODS = {"ga": ga, "cmaes": cmaes, "multistart": multistart}
 # Runner defaults on top of each module's Config defaults (the GA's are the study's settings).
@@ -127,6 +135,23 @@ def _problem(
     if key not in _PROBLEMS:
         _PROBLEMS[key] = (evaluator, make_problem(formulation, evaluator, box=box))
     return _PROBLEMS[key][1]
+
+
+def program_group(
+    method: str,
+    preset: str,
+    evaluator: Evaluator,
+    penalty_weight_J: float | None = None,
+    box: tuple[Any, Any] | None = None,
+) -> Hashable:
+    """Equal for :func:`optimize` runs that use the same compiled programs (the box and the seed
+    are inputs of them): :func:`baxter_jax.util.parallel.run_grouped` runs these one after another."""
+    formulation = (
+        Formulation(preset)
+        if penalty_weight_J is None
+        else Formulation(preset, penalty_weight_J=penalty_weight_J)
+    )
+    return (method, base.program_key(_problem(evaluator, formulation, box)))
 
 
 def _study_move(task: Any) -> bool:

@@ -66,6 +66,7 @@ CSV_COLUMNS: tuple[str, ...] = (
 
 __all__ = [
     "DEFAULT_STEPS",
+    "compile_solvers",
     "format_table",
     "parse_steps",
     "plot_stepsize",
@@ -165,22 +166,47 @@ def _max_steps(config: Any) -> int:
     return -(-config.max_iterations // config.iterations_per_step)
 
 
-def _warm_up(problem: Any, config: Any, seed: int) -> float:
-    """Compile both gradient modes' init and block of steps, the programs that :func:`_setting`
-    runs (fd_step is traced: one compile serves all h)."""
+def _warm_up(problem: Any, config: Any, seed: int, gradient: str) -> float:
+    """Compile one gradient mode's init and block of steps, the programs that :func:`_setting`
+    runs (fd_step is traced: one compile serves all h); seconds."""
     import jax
 
     from baxter_jax.optim import base, multistart
 
     t0 = time.perf_counter()
-    for gradient, h in (("exact", None), ("forward", 1e-6)):
-        c = dataclasses.replace(config, gradient=gradient, fd_step=h)
-        out = base.run(
-            multistart, jax.random.PRNGKey(seed), problem, c, max_steps=1,
-            block_steps=base.DEFAULT_BLOCK_STEPS,
-        )  # fmt: skip
-        jax.block_until_ready(out.state)
+    c = dataclasses.replace(
+        config, gradient=gradient, fd_step=None if gradient == "exact" else 1e-6
+    )
+    out = base.run(
+        multistart, jax.random.PRNGKey(seed), problem, c, max_steps=1,
+        block_steps=base.DEFAULT_BLOCK_STEPS,
+    )  # fmt: skip
+    jax.block_until_ready(out.state)
     return time.perf_counter() - t0
+
+
+def compile_solvers(
+    presets: Sequence[str], evaluator: Any, config: Any, seed: int = 0
+) -> dict[str, float]:
+    """Compile every preset's exact and finite-difference solvers before the timed runs, side by
+    side in threads (:func:`baxter_jax.util.parallel.run_grouped`; presets whose problems share
+    programs one after another); the seconds spent per preset. The settings themselves then run
+    one at a time, so their wall times are not shared with other work."""
+    from baxter_jax.optim import base
+    from baxter_jax.problem import make_problem
+    from baxter_jax.util.parallel import run_grouped
+
+    problems = {p: make_problem(p, evaluator) for p in presets}
+    items = [(p, g) for p in presets for g in ("exact", "forward")]
+    seconds = run_grouped(
+        items,
+        lambda item: (base.program_key(problems[item[0]]), item[1]),
+        lambda item: _warm_up(problems[item[0]], config, seed, item[1]),
+    )
+    out = dict.fromkeys(presets, 0.0)
+    for (preset, _), s in zip(items, seconds, strict=True):
+        out[preset] += s
+    return out
 
 
 def stepsize_config(
@@ -214,6 +240,7 @@ def stepsize_study(
     evaluator: Any = None,
     options: dict[str, Any] | None = None,
     progress: bool = False,
+    compile_s: float | None = None,
 ) -> dict[str, Any]:
     """Multistart with forward differences at each step ``h`` and with exact gradients.
 
@@ -228,6 +255,8 @@ def stepsize_study(
         options: further multistart ``Config`` fields (e.g. ``{"n_sobol": 64, "n_uniform": 0}``);
             ``gradient`` and ``fd_step`` are set by the study.
         progress: one line per setting on stderr.
+        compile_s: the solvers were compiled already (:func:`compile_solvers`) in this many
+            seconds; None: compile them first.
 
     Returns:
         dict with ``rows`` (one per step, then the ``exact`` row), ``exact`` (that row),
@@ -256,9 +285,10 @@ def stepsize_study(
     problem = make_problem(preset, evaluator)
     lower, upper = (np.asarray(b) for b in problem.scaled_bounds())
     width = upper - lower
-    if progress:
-        sys.stderr.write("stepsize: compiling the exact and finite-difference solvers...\n")
-    compile_s = _warm_up(problem, config, seed)
+    if compile_s is None:
+        if progress:
+            sys.stderr.write("stepsize: compiling the exact and finite-difference solvers...\n")
+        compile_s = compile_solvers([preset], evaluator, config, seed)[preset]
     rows: list[dict[str, Any]] = []
     zs: list[np.ndarray] = []
     for step in (*steps, None):
