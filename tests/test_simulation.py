@@ -9,6 +9,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless renders (sim_figures defaults to EGL anyway)
 
 import contextlib
+import dataclasses
 import io
 import json
 import pathlib
@@ -345,3 +346,27 @@ def test_cli_optimize_objective_tracked(tmp_path, capsys):
     assert record["evaluations"] == 6 and record["controller"] == "pd-gravity"
     assert json.loads((out / "best.json").read_text())["B"] == record["B"]
     assert cli.main([*args[:-3], "--resume", str(out)]) == EXIT_USAGE
+
+
+def test_closed_loops_in_worker_processes_equal_the_same_loops_here(monkeypatch):
+    """simulate_many in two spawned processes against one at a time in this process: the same
+    records and rollouts, bit for bit (C MuJoCo's arithmetic does not depend on the process)."""
+    monkeypatch.setattr(simulation, "PARALLEL_MIN_STEPS", 0)
+    nominal, gs = params.COEFFICIENT_SETS["nominal"], params.COEFFICIENT_SETS["paper-gs"]
+    jobs = [
+        {"B": nominal[0], "C": nominal[1], "dt": 0.004},
+        {"B": gs[0], "C": gs[1], "dt": 0.004, "controller": "pd", "clearance_m": 0.0},
+        {"B": gs[0], "C": gs[1], "dt": 0.004, "controller": "pd-feedforward"},
+    ]
+    keep = [True, False, True]
+    apart = simulation.simulate_many(jobs, keep, workers=2)
+    here = simulation.simulate_many(jobs, keep, workers=1)
+    for (res_a, r_a), (res_h, r_h), k in zip(apart, here, keep, strict=True):
+        assert json.dumps(res_a) == json.dumps(res_h)
+        assert (r_a is None) == (r_h is None) == (not k)
+        if k:
+            for field in dataclasses.fields(r_a):
+                a, h = getattr(r_a, field.name), getattr(r_h, field.name)
+                np.testing.assert_array_equal(a, h, err_msg=field.name)
+    with pytest.raises(TypeError, match=r"unknown simulation keywords \['clearance'\]"):
+        simulation.simulate_many([{"B": nominal[0], "C": nominal[1], "clearance": 0.1}])

@@ -109,8 +109,107 @@ def simulate_rollout(
     reference_override: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[dict[str, Any], Rollout]:
     """`simulate`'s result and the per-step `Rollout` behind it (for figures and renders)."""
-    B, C = validate_coefficients(B, C)
-    task = task or Task()
+    job = {
+        "B": B,
+        "C": C,
+        "controller": controller,
+        "dt": dt,
+        "task": task,
+        "clearance_m": clearance_m,
+        "with_object": with_object,
+        "hold_hz": hold_hz,
+        "gains": gains,
+        "arm": arm,
+        "reference_override": reference_override,
+    }
+    return simulate_many([job], workers=1)[0]
+
+
+# Closed loops are run side by side in processes when there are at least this many physics steps
+# in all (about 10 s of one core): each is a Python loop over MuJoCo steps, which holds the GIL.
+PARALLEL_MIN_STEPS = 200_000
+_LOOP_KEYWORDS = (
+    "controller", "dt", "task", "clearance_m", "with_object", "hold_hz", "gains", "arm",
+    "reference_override",
+)  # fmt: skip
+
+
+def simulate_many(
+    jobs: Sequence[Mapping[str, Any]],
+    keep_rollouts: Sequence[bool] | None = None,
+    workers: int | None = None,
+) -> list[tuple[dict[str, Any], Rollout | None]]:
+    """`simulate_rollout(**job)` for every job (``B``, ``C`` and `simulate_rollout`'s keywords).
+
+    The closed loops run side by side in up to ``workers`` processes (default
+    :func:`baxter_jax.util.parallel.default_workers`; spawned, JAX on their CPU; only where the
+    jobs have :data:`PARALLEL_MIN_STEPS` physics steps in all), the model energies here. Each
+    loop is the same C MuJoCo arithmetic in any process, so results do not depend on
+    ``workers``. ``keep_rollouts[i]`` False returns None for job i's rollout (not sent back).
+    """
+    from baxter_jax.util.parallel import default_workers
+
+    keep = [True] * len(jobs) if keep_rollouts is None else [bool(k) for k in keep_rollouts]
+    if len(keep) != len(jobs):
+        raise ValueError(f"keep_rollouts has {len(keep)} entries for {len(jobs)} jobs")
+    prepared = []
+    for job in jobs:
+        unknown = set(job) - {"B", "C", *_LOOP_KEYWORDS}
+        if unknown:
+            raise TypeError(f"unknown simulation keywords {sorted(unknown)}")
+        B, C = validate_coefficients(job["B"], job["C"])
+        loop = {
+            "controller": control.DEFAULT_CONTROLLER,
+            "dt": params.SIM_TIMESTEP_S,
+            "task": None,
+            "clearance_m": params.OBJECT_CLEARANCE_M,
+            "with_object": True,
+            "hold_hz": None,
+            "gains": None,
+            "arm": None,
+            "reference_override": None,
+            **{k: v for k, v in job.items() if k not in ("B", "C")},
+        }
+        loop["task"] = loop["task"] or Task()
+        control.check_controller(loop["controller"])
+        prepared.append((B, C, loop))
+    workers = default_workers() if workers is None else workers
+    steps = sum(control.n_steps(loop["task"].t_final_s, loop["dt"]) for *_, loop in prepared)
+    if workers > 1 and len(prepared) > 1 and steps >= PARALLEL_MIN_STEPS:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(
+            min(workers, len(prepared)),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_cpu_only,
+        ) as pool:
+            loops = list(pool.map(_closed_loop_job, prepared, keep))
+    else:
+        loops = [_closed_loop_job(p, k) for p, k in zip(prepared, keep, strict=True)]
+    return [
+        (_result(B, C, n_t, meas, **loop), r)
+        for (B, C, loop), (r, meas, n_t) in zip(prepared, loops, strict=True)
+    ]
+
+
+def _cpu_only() -> None:
+    """A simulation worker computes its references with JAX on the host, never on an accelerator."""
+    jax.config.update("jax_platforms", "cpu")
+
+
+def _closed_loop_job(
+    prepared: tuple[np.ndarray, np.ndarray, dict[str, Any]], keep: bool
+) -> tuple[Rollout | None, dict[str, Any], int]:
+    B, C, loop = prepared
+    r, meas = _closed_loop(B, C, **loop)
+    return (r if keep else None), meas, r.t_s.size
+
+
+def _closed_loop(
+    B, C, *, controller, dt, task, clearance_m, with_object, hold_hz, gains, arm, reference_override
+) -> tuple[Rollout, dict[str, Any]]:
+    """The C MuJoCo part of `simulate_rollout` (no JAX): the rollout and its measurements."""
     mj = scene.scene_model(arm, clearance_m=clearance_m, with_object=with_object)
     mj.opt.timestep = dt
     r = control.rollout_c(
@@ -126,11 +225,20 @@ def simulate_rollout(
         arm=arm,
         reference_override=reference_override,
     )
+    return r, measurements(r)
+
+
+def _result(
+    B, C, n_t: int, meas: dict[str, Any], *, controller, dt, task, clearance_m, with_object,
+    hold_hz, gains, arm, reference_override,
+) -> dict[str, Any]:  # fmt: skip
+    """`simulate`'s record: the measurements beside the model's energies on both grids (the task's,
+    and the physics steps' n_t + 1 samples)."""
+    del reference_override
     model_J = model_energy_J(B, C, task, arm)
-    step_task = Task(task.start_deg, task.end_deg, task.t_final_s, r.t_s.size + 1)
+    step_task = Task(task.start_deg, task.end_deg, task.t_final_s, n_t + 1)
     model_step_J = model_energy_J(B, C, step_task, arm)
-    meas = measurements(r)
-    result = {
+    return {
         "controller": controller,
         "dt_s": dt,
         "hold_hz": hold_hz,
@@ -147,7 +255,6 @@ def simulate_rollout(
         **meas,
         "energy_difference_percent": 100.0 * (meas["measured_energy_J"] / model_step_J - 1.0),
     }
-    return result, r
 
 
 def simulate(B, C, **kwargs) -> dict[str, Any]:
@@ -172,11 +279,23 @@ def clearance_sweep(
 
     Each entry: clearance_m plus `measurements`' collision fields. kwargs go to `simulate`.
     """
+    jobs = _sweep_jobs(sets, clearances_m, kwargs)
+    return _sweep_record(sets, jobs, simulate_many(jobs, [False] * len(jobs)))
+
+
+def _sweep_jobs(sets, clearances_m, kwargs) -> list[dict[str, Any]]:
+    return [
+        {"B": B, "C": C, "clearance_m": float(c), **kwargs}
+        for c in clearances_m
+        for B, C in sets.values()
+    ]
+
+
+def _sweep_record(sets, jobs, results) -> dict[str, list[dict[str, Any]]]:
     out: dict[str, list[dict[str, Any]]] = {name: [] for name in sets}
-    for c in clearances_m:
-        for name, (B, C) in sets.items():
-            res = simulate(B, C, clearance_m=float(c), **kwargs)
-            out[name].append({"clearance_m": float(c), **res["collision"]})
+    names = [name for _ in range(len(jobs) // max(len(sets), 1)) for name in sets]
+    for name, job, (res, _) in zip(names, jobs, results, strict=True):
+        out[name].append({"clearance_m": job["clearance_m"], **res["collision"]})
     return out
 
 
@@ -399,15 +518,29 @@ def experiment_stage(
     task = task or Task()
     all_sets = {name: params.COEFFICIENT_SETS[name] for name in STUDY_SETS}
     all_sets.update(sets or {})
-    runs: dict[str, dict[str, Any]] = {}
+    # Every closed loop of the stage in one batch of jobs, side by side (simulate_many).
+    named = [(name, ctrl) for name in all_sets for ctrl in controllers]
+    jobs = [
+        {"B": all_sets[name][0], "C": all_sets[name][1], "controller": ctrl, "dt": dt, "task": task}
+        for name, ctrl in named
+    ]
+    sweeps = {
+        ctrl: _sweep_jobs(all_sets, clearances_m, {"controller": ctrl, "dt": dt, "task": task})
+        for ctrl in controllers
+    }
+    keep = [ctrl == control.DEFAULT_CONTROLLER for _, ctrl in named]
+    sweep_jobs = [job for js in sweeps.values() for job in js]
+    done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs))
+    runs: dict[str, dict[str, Any]] = {name: {} for name in all_sets}
     default_runs: dict[str, tuple[dict[str, Any], Rollout]] = {}
-    for name, (B, C) in all_sets.items():
-        runs[name] = {}
-        for ctrl in controllers:
-            res, r = simulate_rollout(B, C, controller=ctrl, dt=dt, task=task)
-            runs[name][ctrl] = res
-            if ctrl == control.DEFAULT_CONTROLLER:
-                default_runs[name] = (res, r)
+    for (name, ctrl), (res, r) in zip(named, done[: len(jobs)], strict=True):
+        runs[name][ctrl] = res
+        if ctrl == control.DEFAULT_CONTROLLER:
+            default_runs[name] = (res, r)
+    swept, k = {}, len(jobs)
+    for ctrl, js in sweeps.items():
+        swept[ctrl] = _sweep_record(all_sets, js, done[k : k + len(js)])
+        k += len(js)
     optima = [n for n in all_sets if n != "nominal"]
     shown = (
         min(optima, key=lambda n: runs[n][controllers[0]]["model_energy_J"])
@@ -426,10 +559,7 @@ def experiment_stage(
         "object_clearance_m": params.OBJECT_CLEARANCE_M,
         "runs": runs,
         "savings": _savings(runs, controllers),
-        "clearance_sweep": {
-            ctrl: clearance_sweep(all_sets, clearances_m, controller=ctrl, dt=dt, task=task)
-            for ctrl in controllers
-        },
+        "clearance_sweep": swept,
         "shown_optimum": shown,
     }
     if with_fit:
