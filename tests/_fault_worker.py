@@ -1,7 +1,8 @@
 """One tiny optimization into a folder, killed (os._exit) at its k-th atomic write: test_faults.py.
 
 usage: python _fault_worker.py OUT K MODE
-K = 0: no kill; prints {"writes": n, ...} (the write points of an uninterrupted run).
+K = 0: no kill; prints {"writes": n, "paths": [...], ...} (the write points of an uninterrupted
+run and the file, relative to OUT, that each one writes).
 MODE 'before': the k-th write's temp file is half written, then the process dies (before the
 rename); 'after': the k-th file is written and renamed, then the process dies.
 """
@@ -40,10 +41,12 @@ def main() -> None:
     out, k, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     real = uio.write_bytes_atomic
     count = 0
+    paths = []
 
     def faulty(path, data):
         nonlocal count
         count += 1
+        paths.append(Path(os.path.relpath(path, out)).as_posix())
         if count == k:
             if mode == "before":
                 tmp = Path(path).with_name(Path(path).name + uio.TMP_SUFFIX)
@@ -67,7 +70,16 @@ def main() -> None:
         checkpoint_every=RUN["checkpoint_every"],
         progress=False,
     )
-    print(json.dumps({"writes": count, "B": best["B"], "best_energy_J": best["best_energy_J"]}))
+    print(
+        json.dumps(
+            {
+                "writes": count,
+                "paths": paths,
+                "B": best["B"],
+                "best_energy_J": best["best_energy_J"],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
-"""Fault injection and adversarial use (issue 13): kills at every write point, corrupt files,
-folders that are not ours, NaN results, under-resolved grids, and the smaller cases.
+"""Fault injection and adversarial use (issue 13): kills at the write points of results folders,
+corrupt files, folders that are not ours, NaN results, under-resolved grids, and the smaller cases.
 
 Kills are deterministic: the atomic writer is patched to die (``os._exit`` in a subprocess, an
 exception in process) at its k-th call, before or after the rename, never by timing.
@@ -258,16 +258,30 @@ def _assert_same_run(best, full, folder: Path, full_folder: Path) -> None:
             assert p.stat().st_mode & 0o777 == uio.FILE_MODE, p
 
 
-def test_kill_at_every_write_point_of_an_optimize_folder(ev61, full_run, tmp_path):
+def test_kill_at_each_kind_of_write_point_of_an_optimize_folder(ev61, full_run, tmp_path):
     full, full_folder = full_run
     cache = tmp_path / "jax-cache"
     probe = _worker(tmp_path / "probe", 0, "none", cache)
     assert probe.returncode == 0, probe.stderr
-    n_writes = json.loads(probe.stdout.splitlines()[-1])["writes"]
-    assert n_writes >= 8  # config, a checkpoint and history per step, best.json
+    probed = json.loads(probe.stdout.splitlines()[-1])
+    n_writes, paths = probed["writes"], probed["paths"]
+    assert n_writes == len(paths) >= 8  # config, a checkpoint and history per step, best.json
+    assert {"config.json", "history.csv", "best.json"} <= set(paths), paths
+    assert any(p.startswith("checkpoint/") for p in paths), paths
     # 'before' k: the state after k-1 complete writes plus a half-written temp file; 'after'
     # the last write: every file complete (the process dies before it returns).
-    cases = [(k, "before") for k in range(1, n_writes + 1)] + [(n_writes, "after")]
+    # Each case costs a subprocess (seconds of JAX start-up), and the writes repeat per step:
+    # the checkpoint and history of step s go through the same code as those of step s + 1. So
+    # the kills cover, for every distinct file written, its first write (a folder holding only
+    # what came before: nothing, config only, a checkpoint without its history row, ...) and
+    # its last (a resume from a run's later checkpoint, and all steps done without best.json),
+    # then the last write's 'after'. Every kind of write and every state a resume can start
+    # from is still killed; only the repeats of the middle steps are not.
+    first = {p: paths.index(p) + 1 for p in paths}
+    last = {p: len(paths) - paths[::-1].index(p) for p in paths}
+    kills = sorted(set(first.values()) | set(last.values()))
+    assert kills[0] == 1 and kills[-1] == n_writes
+    cases = [(k, "before") for k in kills] + [(n_writes, "after")]
     for k, mode in cases:
         folder = tmp_path / f"kill-{k}-{mode}"
         killed = _worker(folder, k, mode, cache)
