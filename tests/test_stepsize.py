@@ -88,8 +88,10 @@ def test_parse_steps_accepts():
 
 def test_cli_json_and_out(tmp_path, capsys):
     out = tmp_path / "study"
-    args = ["stepsize", "--steps", "1e-6", "--samples", "121", "--n-starts", "2"]
-    args += ["--max-iterations", "10", "--option", "n_sobol=16", "--option", "n_uniform=0"]
+    # the study fixture's evaluator, lane count and trial points (max_iterations is traced): the
+    # command reuses its compiled multistart programs instead of compiling a second set
+    args = ["stepsize", "--steps", "1e-6", "--samples", "121", "--n-starts", "4"]
+    args += ["--max-iterations", "10", "--option", "n_sobol=32", "--option", "n_uniform=0"]
     rc = main([*args, "--json", "--no-progress", "--out", str(out)])
     assert rc == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
