@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -128,10 +129,12 @@ def simulate_rollout(
 # Closed loops are run side by side in processes when there are at least this many physics steps
 # in all (about 10 s of one core): each is a Python loop over MuJoCo steps, which holds the GIL.
 PARALLEL_MIN_STEPS = 200_000
-_LOOP_KEYWORDS = (
-    "controller", "dt", "task", "clearance_m", "with_object", "hold_hz", "gains", "arm",
-    "reference_override",
-)  # fmt: skip
+# The keywords of a job and their defaults: simulate_rollout's signature is their one owner.
+_LOOP_DEFAULTS = {
+    name: p.default
+    for name, p in inspect.signature(simulate_rollout).parameters.items()
+    if p.kind is inspect.Parameter.KEYWORD_ONLY
+}
 
 
 def simulate_many(
@@ -154,22 +157,11 @@ def simulate_many(
         raise ValueError(f"keep_rollouts has {len(keep)} entries for {len(jobs)} jobs")
     prepared = []
     for job in jobs:
-        unknown = set(job) - {"B", "C", *_LOOP_KEYWORDS}
+        unknown = set(job) - {"B", "C", *_LOOP_DEFAULTS}
         if unknown:
             raise TypeError(f"unknown simulation keywords {sorted(unknown)}")
         B, C = validate_coefficients(job["B"], job["C"])
-        loop = {
-            "controller": control.DEFAULT_CONTROLLER,
-            "dt": params.SIM_TIMESTEP_S,
-            "task": None,
-            "clearance_m": params.OBJECT_CLEARANCE_M,
-            "with_object": True,
-            "hold_hz": None,
-            "gains": None,
-            "arm": None,
-            "reference_override": None,
-            **{k: v for k, v in job.items() if k not in ("B", "C")},
-        }
+        loop = {**_LOOP_DEFAULTS, **{k: v for k, v in job.items() if k not in ("B", "C")}}
         loop["task"] = loop["task"] or Task()
         control.check_controller(loop["controller"])
         prepared.append((B, C, loop))
