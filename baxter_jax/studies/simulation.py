@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import itertools
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -284,9 +285,11 @@ def _sweep_jobs(sets, clearances_m, kwargs) -> list[dict[str, Any]]:
 
 
 def _sweep_record(sets, jobs, results) -> dict[str, list[dict[str, Any]]]:
+    """{name: [collision per clearance]} of `_sweep_jobs`' jobs (every set, clearance by clearance)."""
     out: dict[str, list[dict[str, Any]]] = {name: [] for name in sets}
-    names = [name for _ in range(len(jobs) // max(len(sets), 1)) for name in sets]
-    for name, job, (res, _) in zip(names, jobs, results, strict=True):
+    for name, (job, (res, _)) in zip(
+        itertools.cycle(sets), zip(jobs, results, strict=True), strict=False
+    ):
         out[name].append({"clearance_m": job["clearance_m"], **res["collision"]})
     return out
 
@@ -529,10 +532,10 @@ def experiment_stage(
         runs[name][ctrl] = res
         if ctrl == control.DEFAULT_CONTROLLER:
             default_runs[name] = (res, r)
-    swept, k = {}, len(jobs)
-    for ctrl, js in sweeps.items():
-        swept[ctrl] = _sweep_record(all_sets, js, done[k : k + len(js)])
-        k += len(js)
+    rest = iter(done[len(jobs) :])
+    swept = {
+        ctrl: _sweep_record(all_sets, js, [next(rest) for _ in js]) for ctrl, js in sweeps.items()
+    }
     optima = [n for n in all_sets if n != "nominal"]
     shown = (
         min(optima, key=lambda n: runs[n][controllers[0]]["model_energy_J"])
