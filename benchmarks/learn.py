@@ -1,10 +1,13 @@
 """Throughput of the amortized policy: inference plus the energy report of its trajectories.
 
     python benchmarks/learn.py [--config experiments/learn.toml] [--policy RESULTS_DIR]
-                               [--batches 10000,100000,1000000] [--chunk N] [--repeats 3] [--out DIR]
+                               [--batches 10000,100000,1000000] [--refine 0,30] [--chunk N]
+                               [--repeats 3] [--out DIR]
 
 For each batch size N: N random moves from the config's distribution (drawn on the device),
-the policy's (B, C) and `Evaluator.report` at 1201 samples (energy and strict feasibility),
+the policy's (B, C) (`learn.solver`: with K heads the best of the K candidates by the
+constrained objective at the training's samples; `--refine R` adds rows with R steps of
+projected Adam from there) and `Evaluator.report` at 1201 samples (energy and strict feasibility),
 as `lax.map` over chunks of `--chunk` moves (default: the evaluator's chunk size for the
 device) inside one `jit`. Timed after a warm-up call (compile time reported apart), best of
 `--repeats`. Parameters: a trained run's `params.npz` (`--policy`) or, without it, a fresh
@@ -14,6 +17,7 @@ record (rows, device, versions, command) goes to `--out` (default benchmarks/res
 
 import argparse
 import datetime
+import itertools
 import math
 import sys
 import time
@@ -28,9 +32,16 @@ from baxter_jax.util.info import run_info
 from baxter_jax.util.io import write_json_atomic
 
 
-def policy_rate(policy, net, config, n: int, chunk: int, repeats: int) -> dict:
+def policy_rate(policy, net, config, n: int, chunk: int, repeats: int, refine: int = 0) -> dict:
     """Moves/s of policy + report for n moves in chunks of `chunk` (n rounded up to chunks)."""
     ev = learn.evaluator_for(config, params.N_SAMPLES)
+    solve = learn.solver(
+        policy,
+        learn.evaluator_for(config, config.train.n_samples),
+        refine,
+        learning_rate=config.heldout.refine_learning_rate,
+        penalty_weight_J=config.train.penalty_weight_J,
+    )
     dtype = jnp.float64 if config.dtype == "float64" else jnp.float32
     chunk = min(chunk, n)
     n_chunks = math.ceil(n / chunk)
@@ -41,7 +52,7 @@ def policy_rate(policy, net, config, n: int, chunk: int, repeats: int) -> dict:
         stacked = jax.tree.map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]), moves)
 
         def one(m: Move):
-            B, C = policy(net, m)
+            B, C = solve(net, m)
             report = ev.report(B, C, m)
             return report.energy_J, report.feasible
 
@@ -61,6 +72,8 @@ def policy_rate(policy, net, config, n: int, chunk: int, repeats: int) -> dict:
     moves = n_chunks * chunk
     return {
         "moves": moves,
+        "heads": config.policy.heads,
+        "refine_iterations": refine,
         "chunk": chunk,
         "wall_s": wall,
         "moves_per_s": moves / wall,
@@ -76,6 +89,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="the config's [quick] network")
     parser.add_argument("--policy", metavar="DIR", help="a `baxter-jax learn` results folder")
     parser.add_argument("--batches", default="10000,100000,1000000")
+    parser.add_argument("--refine", default="0", help="refinement iterations per row, e.g. 0,30")
     parser.add_argument("--chunk", type=int, help="moves per chunk (default: the evaluator's)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--x64", action="store_true")
@@ -91,10 +105,12 @@ def main(argv=None) -> int:
         net = policy.init(jax.random.PRNGKey(config.seed), jnp.dtype(config.dtype))
     chunk = args.chunk or learn.evaluator_for(config, params.N_SAMPLES).chunk_size
     rows = []
-    for n in (int(float(b)) for b in args.batches.split(",")):
-        row = policy_rate(policy, net, config, n, chunk, args.repeats)
+    batches = [int(float(b)) for b in args.batches.split(",")]
+    for refine, n in itertools.product([int(r) for r in args.refine.split(",")], batches):
+        row = policy_rate(policy, net, config, n, chunk, args.repeats, refine)
         print(
-            f"{row['moves']:>9} moves (chunk {row['chunk']}): {row['moves_per_s']:.3e} moves/s, "
+            f"{row['moves']:>9} moves, {refine} refinement steps (chunk {row['chunk']}): "
+            f"{row['moves_per_s']:.3e} moves/s, "
             f"{row['wall_s']:.3f} s, feasible {row['feasible_fraction']:.3f}",
             file=sys.stderr,
         )

@@ -30,7 +30,7 @@ HELDOUT_FIELDS = {
 def tiny(**train) -> learn.LearnConfig:
     """A config that trains and evaluates in seconds (21 samples for the gradients)."""
     return learn.LearnConfig(
-        policy=learn.PolicyConfig(hidden=(8,)),
+        policy=learn.PolicyConfig(hidden=(8,), heads=1),
         train=learn.TrainConfig(
             **{
                 "steps": 16,
@@ -55,7 +55,9 @@ def tiny(**train) -> learn.LearnConfig:
 
 @pytest.mark.parametrize("box", learn.BOXES)
 def test_policy_outputs_stay_strictly_inside_the_box(box):
-    config = dataclasses.replace(tiny(), policy=learn.PolicyConfig(hidden=(8, 8), box=box))
+    config = dataclasses.replace(
+        tiny(), policy=learn.PolicyConfig(hidden=(8, 8), box=box, heads=1)
+    )
     policy = learn.policy_of(config)
     net = policy.init(jax.random.PRNGKey(1), jnp.float32)
     # huge weights drive the sigmoids into saturation in both directions
@@ -107,7 +109,7 @@ def test_loss_gradient_matches_central_differences_float64(output, noise):
     config = dataclasses.replace(
         tiny(n_samples=11),
         dtype="float64",
-        policy=learn.PolicyConfig(hidden=(3,), output=output),
+        policy=learn.PolicyConfig(hidden=(3,), output=output, heads=1),
     )
     policy = learn.policy_of(config)
     ev = learn.evaluator_for(config, config.train.n_samples)
@@ -193,11 +195,12 @@ def test_distillation_regresses_on_solutions_from_the_box_centre_and_resumes(tmp
 def write_tiny_toml(path: Path) -> Path:
     text = (ROOT / "experiments" / "learn.toml").read_text()
     text = text[: text.index("[quick]")] + (
-        '[quick]\nname = "tiny"\n[quick.policy]\nhidden = [8]\n'
+        '[quick]\nname = "tiny"\n[quick.policy]\nhidden = [8]\nheads = 2\n'
         "[quick.train]\nsteps = 16\nbatch_size = 8\nlearning_rate = 3e-2\nwarmup_steps = 2\n"
         "n_samples = 21\ncheckpoint_every = 8\n"
         "[quick.heldout]\nn_moves = 3\nstarts = 2\nrelaxed_iterations = 3\n"
         "strict_iterations = 4\nreference_moves = 0\nbox_comparison_moves = 0\n"
+        "refine_iterations = 2\n"
     )
     path.write_text(text)
     return path
@@ -238,9 +241,11 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     assert summary["config"]["name"] == "tiny" and summary["training"]["steps"] == 16
     assert summary["heldout"]["timings_s"]["policy_inference_per_move"] > 0
     assert "versions" in summary["run_info"]
-    policy, net, _ = learn.load_policy(out)
-    B, _ = policy(net, move)
+    policy, net, loaded = learn.load_policy(out)
+    assert policy.config.heads == 2
+    B, _ = learn.solver(policy, learn.evaluator_for(loaded, loaded.train.n_samples))(net, move)
     np.testing.assert_allclose(np.asarray(B), rows[0]["B"], rtol=1e-6)
+    assert summary["heldout"]["refined"]["iterations"] == 2
     assert main(["learn", str(config), "--quick", "--out", str(out)]) == 2  # not overwritten
     assert "already holds a run; continue it with --resume" in capsys.readouterr().err
 
@@ -260,6 +265,14 @@ def test_config_validation_names_the_key(tmp_path):
         learn.TrainConfig(distill_moves=8)
     with pytest.raises(ValueError, match=r"policy\.output"):
         learn.PolicyConfig(output="tanh")
+    with pytest.raises(ValueError, match=r"policy\.heads"):
+        learn.PolicyConfig(heads=0)
+    with pytest.raises(ValueError, match=r"policy\.heads.*distillation"):
+        learn.LearnConfig.from_dict(
+            {"policy": {"heads": 2}, "train": {"distill_moves": 8, "distill_steps": 400}}
+        )
+    with pytest.raises(ValueError, match=r"heldout\.refine_iterations"):
+        learn.HeldoutConfig(refine_iterations=-1)
     with pytest.raises(ValueError, match=r"config: epochs: unknown key"):
         learn.LearnConfig.from_dict({"epochs": 3})
     bad = tmp_path / "bad.toml"
@@ -282,3 +295,98 @@ def test_docs_example_runs(monkeypatch):
     monkeypatch.chdir(ROOT)
     for block in blocks:
         exec(compile(block, "docs/learning.md", "exec"), {})  # noqa: S102 (the docs' own code)
+
+
+def heads_config(k: int, **heldout) -> learn.LearnConfig:
+    config = tiny()
+    return dataclasses.replace(
+        config,
+        policy=learn.PolicyConfig(hidden=(8,), heads=k),
+        heldout=dataclasses.replace(config.heldout, **heldout),
+    )
+
+
+def noisy_net(policy, seed: int, scale: float = 0.5):
+    net = policy.init(jax.random.PRNGKey(seed))
+    keys = iter(jax.random.split(jax.random.PRNGKey(seed + 1), 8))
+    return jax.tree.map(lambda x: x + scale * jax.random.normal(next(keys), x.shape), net)
+
+
+def per_head_objectives(policy, net, moves, ev) -> np.ndarray:
+    """(M, K) each head's constrained objective, one head at a time (the reference)."""
+    v = np.asarray(policy.raw_candidates(net, moves))
+    cols = []
+    for k in range(v.shape[1]):
+        u = np.clip(v[:, k], learn.INSIDE_MARGIN, 1 - learn.INSIDE_MARGIN)
+        B, C = learn.box_coefficients(
+            jnp.asarray(u[:, :7]), jnp.asarray(u[:, 7:]), moves.t_final_s, policy.config.box
+        )
+        cols.append(np.asarray(ev.objective(B, C, moves)))
+    return np.stack(cols, axis=1)
+
+
+def test_heads_train_on_their_best_candidate_and_the_solver_picks_it():
+    config = heads_config(3)
+    policy = learn.policy_of(config)
+    ev = learn.evaluator_for(config, config.train.n_samples)
+    net = noisy_net(policy, 10)
+    moves = config.moves.sample(jax.random.PRNGKey(12), 24, jnp.float32)
+    f = per_head_objectives(policy, net, moves, ev)
+    assert len(set(np.argmin(f, 1).tolist())) > 1  # the heads differ: several win somewhere
+    for eps in (0.0, 0.3):
+        loss = learn.training_loss(policy, ev, config.train.penalty_weight_J, wta_epsilon=eps)
+        expected = np.mean((1 - eps) * f.min(1) + eps * f.mean(1))
+        assert float(loss(net, moves)) == pytest.approx(expected, rel=1e-5)
+    # eps = 0: a head that wins no move gets no gradient on its own output weights
+    (loser,) = set(range(3)) - set(np.argmin(f[:4], 1).tolist()) or {None}
+    if loser is not None:
+        few = jax.tree.map(lambda x: x[:4], moves)
+        grad = jax.grad(learn.training_loss(policy, ev, config.train.penalty_weight_J))(net, few)
+        w = np.asarray(grad["layers"][-1]["w"]).reshape(8, 3, 14)
+        assert np.all(w[:, loser] == 0) and np.any(w != 0)
+    B, C = learn.solver(policy, ev)(net, moves)
+    B_k, C_k = policy.candidates(net, moves)
+    pick = np.argmin(f, 1)
+    np.testing.assert_array_equal(np.asarray(B), np.asarray(B_k)[np.arange(24), pick])
+    np.testing.assert_array_equal(np.asarray(C), np.asarray(C_k)[np.arange(24), pick])
+    with pytest.raises(ValueError, match=r"3 heads.*learn\.solver"):
+        policy(net, moves)
+
+
+def test_solver_refines_any_batch_shape_and_one_head_is_the_policy():
+    config = tiny()
+    policy = learn.policy_of(config)
+    ev = learn.evaluator_for(config, config.train.n_samples)
+    net = noisy_net(policy, 20, scale=0.3)
+    moves = config.moves.sample(jax.random.PRNGKey(21), 6, jnp.float32)
+    moves = jax.tree.map(lambda x: x.reshape((2, 3) + x.shape[1:]), moves)  # leading (2, 3)
+    B0, C0 = jax.jit(learn.solver(policy, ev))(net, moves)
+    B, C = jax.jit(policy)(net, moves)
+    np.testing.assert_array_equal(np.asarray(B0), np.asarray(B))
+    np.testing.assert_array_equal(np.asarray(C0), np.asarray(C))
+    B1, C1 = jax.jit(learn.solver(policy, ev, 25, learning_rate=0.02))(net, moves)
+    assert B1.shape == C1.shape == (2, 3, 7)
+    before, after = ev.objective(B0, C0, moves), ev.objective(B1, C1, moves)
+    assert np.all(np.asarray(after) < np.asarray(before)), (before, after)
+    u_B, u_C = learn.box_units(B1, C1, moves.t_final_s, "hull")
+    assert np.all((np.asarray(u_B) >= -1e-4) & (np.asarray(u_B) <= 1 + 1e-4))
+    assert np.all((np.asarray(u_C) >= 0) & (np.asarray(u_C) <= 1))
+
+
+def test_heldout_of_heads_and_refinement_reports_what_it_measured():
+    config = heads_config(2, refine_iterations=3, n_moves=4)
+    policy = learn.policy_of(config)
+    net = noisy_net(policy, 30, scale=0.2)
+    rows, stats = learn.evaluate_heldout(config, net)
+    ev = learn.evaluator_for(config, params.N_SAMPLES)
+    for row in rows:
+        move = Move(*(jnp.asarray(row[k]) for k in ("start_deg", "end_deg", "t_final_s")))
+        for prefix in ("", "refined_"):
+            energy = ev.energy(jnp.asarray(row[prefix + "B"]), jnp.asarray(row[prefix + "C"]), move)
+            assert float(energy) == pytest.approx(row[prefix + "energy_J"], rel=1e-5)
+        assert row["head"] in (0, 1)
+        if row["feasible"]:  # every head is one of the optimum's candidates
+            assert row["gap_percent"] >= -1e-4
+    assert sum(stats["moves_per_head"]) == 4
+    assert stats["refined"]["iterations"] == 3
+    assert stats["timings_s"]["refined_policy_and_report_per_move"] > 0

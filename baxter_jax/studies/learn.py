@@ -105,8 +105,10 @@ __all__ = [
     "optimize_moves",
     "optimizer_of",
     "policy_of",
+    "projected_adam",
     "reference_optimum",
     "run_learn",
+    "solver",
     "train",
     "training_loss",
 ]
@@ -224,6 +226,7 @@ class PolicyConfig(_Section):
     activation: str = "silu"
     box: str = "hull"
     output: str = "clip"
+    heads: int = 8
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, str) or not isinstance(self.hidden, (list, tuple)):
@@ -235,6 +238,7 @@ class PolicyConfig(_Section):
         _choice(self._where("activation"), self.activation, tuple(ACTIVATIONS))
         _choice(self._where("box"), self.box, BOXES)
         _choice(self._where("output"), self.output, OUTPUTS)
+        _int(self._where("heads"), self.heads, 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,7 +274,7 @@ class TrainConfig(_Section):
     warmup_steps: int = 100
     final_lr_fraction: float = 0.01
     clip_norm: float = 1.0
-    n_samples: int = params.N_SAMPLES
+    n_samples: int = 201
     penalty_weight_J: float = params.PENALTY_WEIGHT_J
     checkpoint_every: int = 200
     excess_weight_J: float = 10.0
@@ -280,6 +284,7 @@ class TrainConfig(_Section):
     distill_iterations: int = 300
     distill_solver_lr: float = 0.02
     finetune_learning_rate: float = 1e-3
+    wta_epsilon: float = 0.05
 
     def __post_init__(self) -> None:
         w = self._where
@@ -299,6 +304,7 @@ class TrainConfig(_Section):
         _int(w("distill_iterations"), self.distill_iterations, 1)
         _float(w("distill_solver_lr"), self.distill_solver_lr, 0.0, 1.0)
         _float(w("finetune_learning_rate"), self.finetune_learning_rate, 0.0)
+        _float(w("wta_epsilon"), self.wta_epsilon, 0.0, 1.0, open_low=False)
         if (self.distill_moves == 0) != (self.distill_steps == 0):
             raise _fail(
                 w("distill_steps"),
@@ -338,6 +344,8 @@ class HeldoutConfig(_Section):
     learning_rate: float = 0.02
     reference_moves: int = 2
     box_comparison_moves: int = 16
+    refine_iterations: int = 30
+    refine_learning_rate: float = 0.01
 
     def __post_init__(self) -> None:
         w = self._where
@@ -350,6 +358,8 @@ class HeldoutConfig(_Section):
         if self.reference_moves > self.n_moves:
             raise _fail(w("reference_moves"), f"must be <= n_moves ({self.n_moves})")
         _int(w("box_comparison_moves"), self.box_comparison_moves, 0)
+        _int(w("refine_iterations"), self.refine_iterations, 0)
+        _float(w("refine_learning_rate"), self.refine_learning_rate, 0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -378,6 +388,10 @@ class LearnConfig:
         _int("seed", self.seed, 0)
         _choice("backend", self.backend, BACKENDS)
         _choice("dtype", self.dtype, DTYPES)
+        if self.policy.heads > 1 and self.train.distill_steps:
+            raise _fail("policy.heads", "more than one head does not go with distillation")
+        if self.policy.heads > 1 and self.train.move_gradient != "raw":
+            raise _fail("policy.heads", 'more than one head needs train.move_gradient = "raw"')
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> LearnConfig:
@@ -463,7 +477,12 @@ class Policy:
 
     Inputs (22 features): start and end angles scaled to [-1, 1] by the joint ranges, their
     difference, and t_f scaled to [-1, 1] over the distribution's range. Outputs: 14 logits
-    -> unit coordinates strictly inside (0, 1) -> (B, C) in the policy's box.
+    per head -> unit coordinates strictly inside (0, 1) -> (B, C) in the policy's box.
+
+    With ``config.heads = K > 1`` (multiple-choice learning) the network proposes K candidate
+    trajectories per move (:meth:`candidates`), trained so that the best of them is good
+    (:func:`training_loss`); which one a move gets is decided by evaluating them
+    (:func:`solver`), so such a policy has no single trajectory of its own to call.
     """
 
     config: PolicyConfig = PolicyConfig()
@@ -472,15 +491,21 @@ class Policy:
     N_FEATURES: ClassVar[int] = 3 * N + 1
 
     def init(self, key: Array, dtype: Any = jnp.float32) -> dict[str, list[dict[str, Array]]]:
-        """Parameters: LeCun-normal hidden layers, zero biases; a zero output layer, so that
-        every move starts at the middle of the box."""
+        """Parameters: LeCun-normal hidden layers, zero biases; the output layer zero (every
+        move starts at the middle of the box), except that with K > 1 heads its weights start
+        small and random (so the heads differ from the first step on)."""
         widths = (self.N_FEATURES, *self.config.hidden)
         keys = jax.random.split(key, len(widths))
         layers = []
         for k, (n_in, n_out) in zip(keys, itertools.pairwise(widths)):
             w = jax.random.normal(k, (n_in, n_out), dtype) / math.sqrt(n_in)
             layers.append({"w": w, "b": jnp.zeros(n_out, dtype)})
-        layers.append({"w": jnp.zeros((widths[-1], 2 * N), dtype), "b": jnp.zeros(2 * N, dtype)})
+        n_out = 2 * N * self.config.heads
+        w = jnp.zeros((widths[-1], n_out), dtype)
+        if self.config.heads > 1:
+            k_out = jax.random.fold_in(key, self.config.heads)
+            w = 0.1 * jax.random.normal(k_out, w.shape, dtype) / math.sqrt(widths[-1])
+        layers.append({"w": w, "b": jnp.zeros(n_out, dtype)})
         return {"layers": layers}
 
     def features(self, move: Move) -> Array:
@@ -497,8 +522,8 @@ class Policy:
         t = jnp.broadcast_to(t[..., None], start.shape[:-1] + (1,))
         return jnp.concatenate([start, end, end - start, t], axis=-1)
 
-    def raw_units(self, net: Mapping[str, Any], move: Move) -> Array:
-        """(..., 14) the network's unbounded unit coordinates v (u_B then u_C) before the box.
+    def raw_candidates(self, net: Mapping[str, Any], move: Move) -> Array:
+        """(..., K, 14) every head's unbounded unit coordinates v (u_B then u_C) before the box.
 
         ``output="clip"``: v = 1/2 + z, the box is [0, 1] in v; ``"sigmoid"``: v = sigmoid(z)."""
         act = ACTIVATIONS[self.config.activation]
@@ -507,26 +532,51 @@ class Policy:
         for layer in hidden:
             h = act(h @ layer["w"] + layer["b"])
         z = h @ last["w"] + last["b"]
+        z = z.reshape(z.shape[:-1] + (self.config.heads, 2 * N))
         return 0.5 + z if self.config.output == "clip" else jax.nn.sigmoid(z)
 
-    def units(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
-        """Unit box coordinates (u_B, u_C), each (..., 7) strictly inside (0, 1).
+    def raw_units(self, net: Mapping[str, Any], move: Move) -> Array:
+        """(..., 14) a one-head policy's unbounded unit coordinates (:meth:`raw_candidates`)."""
+        self._one_head("raw_units")
+        return self.raw_candidates(net, move)[..., 0, :]
+
+    def _one_head(self, name: str) -> None:
+        if self.config.heads > 1:
+            raise ValueError(
+                f"Policy.{name}: this policy has {self.config.heads} heads, whose trajectories "
+                "are chosen by evaluating them: use learn.solver(policy, evaluator) (or "
+                "policy.candidates for all of them)"
+            )
+
+    def to_units(self, v: Array) -> Array:
+        """Unbounded unit coordinates v -> unit coordinates strictly inside (0, 1).
 
         ``output="clip"``: v clipped to [m, 1 - m] with a straight-through gradient (the
         gradient at the clipped point passes to v unchanged, as a projected gradient step does),
         so a bound is reached exactly where the optimum lies on it; ``"sigmoid"``:
         m + (1 - 2 m) v, whose gradient vanishes towards the bounds."""
-        v = self.raw_units(net, move)
         if self.config.output == "clip":
             # clip(v) + 0 exactly in the forward pass, gradient 1 (straight through)
             clipped = jax.lax.stop_gradient(jnp.clip(v, INSIDE_MARGIN, 1.0 - INSIDE_MARGIN))
-            u = clipped + (v - jax.lax.stop_gradient(v))
-        else:
-            u = INSIDE_MARGIN + (1.0 - 2.0 * INSIDE_MARGIN) * v
+            return clipped + (v - jax.lax.stop_gradient(v))
+        return INSIDE_MARGIN + (1.0 - 2.0 * INSIDE_MARGIN) * v
+
+    def units(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
+        """Unit box coordinates (u_B, u_C) of a one-head policy, each (..., 7), strictly inside
+        (0, 1) (:meth:`to_units`)."""
+        u = self.to_units(self.raw_units(net, move))
         return u[..., :N], u[..., N:]
 
+    def candidates(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
+        """(B, C), each (..., K, 7): every head's trajectory, in the study's convention."""
+        u = self.to_units(self.raw_candidates(net, move))
+        t_f = jnp.asarray(move.t_final_s)[..., None]
+        return box_coefficients(u[..., :N], u[..., N:], t_f, self.config.box)
+
     def __call__(self, net: Mapping[str, Any], move: Move) -> tuple[Array, Array]:
-        """(B, C), each (..., 7), in the study's convention (t in s), inside the policy's box."""
+        """(B, C), each (..., 7), in the study's convention (t in s), inside the policy's box
+        (a one-head policy; :func:`solver` for any)."""
+        self._one_head("__call__")
         u_B, u_C = self.units(net, move)
         return box_coefficients(u_B, u_C, move.t_final_s, self.config.box)
 
@@ -581,29 +631,62 @@ def optimizer_of(train: TrainConfig) -> optax.GradientTransformation:
 
 
 def training_loss(
-    policy: Policy, evaluator: Evaluator, penalty_weight_J: float, excess_weight_J: float = 0.0
+    policy: Policy,
+    evaluator: Evaluator,
+    penalty_weight_J: float,
+    excess_weight_J: float = 0.0,
+    wta_epsilon: float = 0.0,
 ) -> Callable[[Any, Move], Array]:
     """loss(net, moves) -> () J: the mean constrained objective of the policy's trajectories,
     plus ``excess_weight_J`` times the mean squared excess of the unclipped unit coordinates
-    beyond the box (``policy.output = "clip"``; 0 inside the box)."""
+    beyond the box (``policy.output = "clip"``; 0 inside the box).
+
+    With K > 1 heads, a move's objective is the relaxed winner-takes-all
+    (1 - ``wta_epsilon``) min_k f_k + ``wta_epsilon`` mean_k f_k over its K candidates: the
+    best head learns the move, and the small share of the mean keeps every head near good
+    trajectories (a head that never wins would otherwise never learn)."""
 
     def loss(net: Any, moves: Move) -> Array:
-        return sum(_loss_terms(policy, evaluator, penalty_weight_J, excess_weight_J, net, moves))
+        value, excess, _ = _loss_terms(
+            policy, evaluator, penalty_weight_J, excess_weight_J, net, moves, wta_epsilon
+        )
+        return value + excess
 
     return loss
 
 
-def _loss_terms(policy, evaluator, penalty_weight_J, excess_weight_J, net, moves, objective=True):
-    """(mean objective, excess term) of a batch, both in J (``objective=False``: 0, excess)."""
-    excess = jnp.zeros((), jnp.result_type(moves.start_deg))
-    values = excess
-    if objective:
+def _head_lanes(moves: Move) -> Move:
+    """Moves (...) with an axis for the heads, (..., 1), to broadcast over K candidates."""
+    return Move(
+        moves.start_deg[..., None, :], moves.end_deg[..., None, :], moves.t_final_s[..., None]
+    )
+
+
+def _loss_terms(
+    policy, evaluator, penalty_weight_J, excess_weight_J, net, moves, wta_epsilon=0.0
+) -> tuple[Array, Array, Array]:
+    """(training objective, excess term, mean objective of the trajectories the policy gives)
+    of a batch, all J (see :func:`training_loss`; with K heads the last is the mean of each
+    move's best head). ``evaluator=None``: the excess term only (the others 0)."""
+    zero = jnp.zeros((), jnp.result_type(moves.start_deg))
+    value = given = zero
+    if evaluator is not None and policy.config.heads == 1:
         B, C = policy(net, moves)
         values = evaluator.objective(B, C, moves, penalty_weight_J=penalty_weight_J, gradient=True)
+        value = given = jnp.mean(values)
+    elif evaluator is not None:
+        B, C = policy.candidates(net, moves)
+        values = evaluator.objective(
+            B, C, _head_lanes(moves), penalty_weight_J=penalty_weight_J, gradient=True
+        )
+        best = jnp.min(values, axis=-1)
+        value = jnp.mean((1.0 - wta_epsilon) * best + wta_epsilon * jnp.mean(values, -1))
+        given = jax.lax.stop_gradient(jnp.mean(best))
+    excess = zero
     if policy.config.output == "clip" and excess_weight_J > 0:
-        v = policy.raw_units(net, moves)
+        v = policy.raw_candidates(net, moves)
         excess = excess_weight_J * jnp.mean(jnp.sum((v - jnp.clip(v, 0.0, 1.0)) ** 2, axis=-1))
-    return jnp.mean(values), excess
+    return value, excess, given
 
 
 def normalized_move_loss(
@@ -743,12 +826,12 @@ def _train_step(config: LearnConfig) -> Callable[[Any, Any, Array], tuple[Any, A
     def loss(net: Any, moves: Move) -> tuple[Array, Array]:
         if t.move_gradient == "normalized":
             surrogate, objective = normalized(net, moves)
-            _, excess = _loss_terms(policy, None, 0.0, t.excess_weight_J, net, moves, False)
+            excess = _loss_terms(policy, None, 0.0, t.excess_weight_J, net, moves)[1]
             return surrogate + excess, objective
-        objective, excess = _loss_terms(
-            policy, evaluator, t.penalty_weight_J, t.excess_weight_J, net, moves
+        value, excess, given = _loss_terms(
+            policy, evaluator, t.penalty_weight_J, t.excess_weight_J, net, moves, t.wta_epsilon
         )
-        return objective + excess, objective
+        return value + excess, given
 
     @jax.jit
     def step_fn(net: Any, opt: Any, k: Array) -> tuple[Any, Any, Array]:
@@ -923,6 +1006,84 @@ def center_lanes(n_moves: int, dtype: Any = jnp.float32) -> Array:
     return jnp.full((n_moves, 1, 2 * N), 0.5, dtype)
 
 
+def projected_adam(
+    evaluator: Evaluator,
+    u: Array,
+    moves: Move,
+    iterations: int,
+    *,
+    box: str = "hull",
+    learning_rate: float = 0.02,
+    penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+    relaxed: bool = False,
+) -> Array:
+    """``iterations`` steps of projected Adam on unit coordinates u (..., 14) of the moves (...):
+    step ``learning_rate`` of the box width with cosine decay (to 1 %), each step clipped back
+    into [0, 1]; on the constrained objective, or on the energy alone with ``relaxed``, its
+    gradient under ``evaluator``'s samples. Every move descends on its own objective (the sum's
+    gradient); a non-finite gradient entry is taken as 0. Pure: jit it, vmap it."""
+    if iterations == 0:
+        return u
+    tx = optax.adam(optax.cosine_decay_schedule(learning_rate, iterations, alpha=0.01))
+
+    def total(v: Array) -> Array:
+        values = _lane_objectives(evaluator, v, moves, box, penalty_weight_J, relaxed)
+        return jnp.sum(jnp.where(jnp.isfinite(values), values, 0.0))
+
+    def body(carry, _):
+        v, opt = carry
+        g = jax.grad(total)(v)
+        updates, opt = tx.update(jnp.where(jnp.isfinite(g), g, 0.0), opt)
+        return (jnp.clip(v + updates, 0.0, 1.0), opt), None
+
+    return jax.lax.scan(body, (u, tx.init(u)), None, length=iterations)[0][0]
+
+
+def _best_head(evaluator: Evaluator, u: Array, move: Move, box: str, weight: float) -> Array:
+    """(...) index of the candidate (u (..., K, 14)) of the lowest constrained objective."""
+    values = _lane_objectives(evaluator, u, _head_lanes(move), box, weight)
+    return jnp.argmin(jnp.where(jnp.isfinite(values), values, jnp.inf), axis=-1)
+
+
+def solver(
+    policy: Policy,
+    evaluator: Evaluator,
+    refine_iterations: int = 0,
+    *,
+    learning_rate: float = 0.01,
+    penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+) -> Callable[[Any, Move], tuple[Array, Array]]:
+    """solve(net, move) -> (B, C) (..., 7): the policy's trajectory for any batch of moves.
+
+    One head: the policy's output. K heads: the candidate of the lowest constrained objective
+    under ``evaluator`` (K evaluations; at the training's 201 samples they cost about K / 6 of
+    one 1201-sample report). ``refine_iterations`` > 0: then that many steps of
+    :func:`projected_adam` on the move's constrained objective from there, gradients under
+    ``evaluator`` (an amortized warm start with a short per-move refinement: dearer than the
+    policy alone, far cheaper than a per-move optimization; docs/learning.md measures the
+    trade). Pure: jit it, vmap it."""
+    box = policy.config.box
+
+    def solve(net: Any, move: Move) -> tuple[Array, Array]:
+        u = policy.to_units(policy.raw_candidates(net, move))  # (..., K, 14)
+        if policy.config.heads > 1:
+            best = _best_head(evaluator, u, move, box, penalty_weight_J)
+            u = jnp.take_along_axis(u, best[..., None, None], axis=-2)
+        u = jax.lax.stop_gradient(u[..., 0, :]) if refine_iterations else u[..., 0, :]
+        u = projected_adam(
+            evaluator,
+            u,
+            move,
+            refine_iterations,
+            box=box,
+            learning_rate=learning_rate,
+            penalty_weight_J=penalty_weight_J,
+        )
+        return box_coefficients(u[..., :N], u[..., N:], move.t_final_s, box)
+
+    return solve
+
+
 @functools.cache
 def _solver(
     evaluator: Evaluator,
@@ -938,21 +1099,16 @@ def _solver(
     """The jitted batched multistart of :func:`optimize_moves` (compiled once per batch shape)."""
 
     def stage(u: Array, lanes: Move, n: int, relaxed: bool) -> Array:
-        if n == 0:
-            return u
-        tx = optax.adam(optax.cosine_decay_schedule(learning_rate, n, alpha=0.01))
-
-        def total(v: Array) -> Array:
-            values = _lane_objectives(evaluator, v, lanes, box, penalty_weight_J, relaxed)
-            return jnp.sum(jnp.where(jnp.isfinite(values), values, 0.0))
-
-        def body(carry, _):
-            v, opt = carry
-            g = jax.grad(total)(v)
-            updates, opt = tx.update(jnp.where(jnp.isfinite(g), g, 0.0), opt)
-            return (jnp.clip(v + updates, 0.0, 1.0), opt), None
-
-        return jax.lax.scan(body, (u, tx.init(u)), None, length=n)[0][0]
+        return projected_adam(
+            evaluator,
+            u,
+            lanes,
+            n,
+            box=box,
+            learning_rate=learning_rate,
+            penalty_weight_J=penalty_weight_J,
+            relaxed=relaxed,
+        )
 
     @jax.jit
     def solve(key: Array, moves: Move, initial: Array) -> dict[str, Array]:
@@ -1112,17 +1268,34 @@ def evaluate_heldout(
     final_ev = evaluator_for(config, params.N_SAMPLES)
     grad_ev = evaluator_for(config, config.train.n_samples)
 
-    infer = jax.jit(lambda net, moves: policy(net, moves))
-    infer_report = jax.jit(lambda net, moves: final_ev.report(*policy(net, moves), moves))
-    (B, C), infer_s = _timed(lambda: infer(net, moves), repeats=10)
-    report, infer_report_s = _timed(lambda: infer_report(net, moves), repeats=3)
+    h, weight = config.heldout, config.train.penalty_weight_J
+
+    def timed_solver(refine_iterations: int) -> tuple[Array, Array, Any, float, float]:
+        """(B, C, 1201-sample report, s per batch for (B, C), s with the report)."""
+        solve = jax.jit(
+            solver(
+                policy,
+                grad_ev,
+                refine_iterations,
+                learning_rate=h.refine_learning_rate,
+                penalty_weight_J=weight,
+            )
+        )
+        with_report = jax.jit(lambda net, moves: final_ev.report(*solve(net, moves), moves))
+        (B, C), solve_s = _timed(lambda: solve(net, moves), repeats=10 if refine_iterations else 3)
+        report, report_s = _timed(lambda: with_report(net, moves), repeats=3)
+        return B, C, report, solve_s, report_s
+
+    B, C, report, infer_s, infer_report_s = timed_solver(0)
     if log:
         log(f"held-out: policy on {m} moves in {infer_report_s:.3g} s; per-move optima ...")
+    refined = timed_solver(h.refine_iterations) if h.refine_iterations else None
 
-    # warm lanes: the box centre and the policy's own output (so the optimum is at least a local
-    # refinement of the policy's trajectory, never a weaker point than it)
-    u_policy = jnp.concatenate(policy.units(net, moves), axis=-1)[:, None, :]
-    initial = jnp.concatenate([center_lanes(m, u_policy.dtype), u_policy], axis=1)
+    # warm lanes: the box centre and every head's output (so the optimum is at least a local
+    # refinement of the policy's trajectories, never a weaker point than them)
+    u_heads = policy.to_units(policy.raw_candidates(net, moves))  # (m, K, 14)
+    initial = jnp.concatenate([center_lanes(m, u_heads.dtype), u_heads], axis=1)
+    k = config.policy.heads
     t0 = time.perf_counter()
     best = optimize_moves(
         grad_ev,
@@ -1160,24 +1333,19 @@ def evaluate_heldout(
         }
         for i in range(m)
     ]
-    lane = np.asarray(best["lane"])
-    h = config.heldout
-    p90 = float(np.percentile(gap[f_opt & f_pol], 90)) if (f_opt & f_pol).any() else None
+    lane = np.asarray(best["lane"]) - h.starts  # warm lanes: centre, K heads; then as they were
     stats: dict[str, Any] = {
         "moves": m,
         "optimum_lane_won": {
-            "uniform_start": int((lane < h.starts).sum()),
-            "box_centre": int(((lane == h.starts) | (lane == h.starts + 2)).sum()),
-            "policy_output_refined": int((lane == h.starts + 1).sum()),
-            "policy_output_as_is": int((lane == h.starts + 3).sum()),
+            "uniform_start": int((lane < 0).sum()),
+            "box_centre": int(((lane == 0) | (lane == k + 1)).sum()),
+            "policy_output_refined": int(((lane >= 1) & (lane <= k)).sum()),
+            "policy_output_as_is": int((lane > k + 1).sum()),
         },
         "optimum_feasible": int(f_opt.sum()),
         "policy_feasible": int(f_pol.sum()),
         "policy_feasible_where_optimum_feasible": int((f_pol & f_opt).sum()),
-        "mean_gap_percent": _mean(gap[f_opt & f_pol]),
-        "median_gap_percent": _median(gap[f_opt & f_pol]),
-        "p90_gap_percent": p90,
-        "max_gap_percent": _max(gap[f_opt & f_pol]),
+        **_gap_stats(gap, f_pol, f_opt),
         "mean_gap_percent_where_optimum_feasible": _mean(gap[f_opt]),
         "mean_policy_energy_J": _mean(e_pol[f_opt & f_pol]),
         "mean_optimum_energy_J": _mean(e_opt[f_opt & f_pol]),
@@ -1188,8 +1356,52 @@ def evaluate_heldout(
             "optimum_batch_wall": optimum_s,
         },
     }
+
+    def judged(name: str, B_x, C_x, rep) -> np.ndarray:
+        """Per-move columns and summary statistics of another trajectory per move."""
+        e_x, f_x = np.asarray(rep.energy_J, float), np.asarray(rep.feasible)
+        gap_x = 100.0 * (e_x - e_opt) / e_opt
+        for i, row in enumerate(rows):
+            row[f"{name}_B"] = np.asarray(B_x[i], float).tolist()
+            row[f"{name}_C"] = np.asarray(C_x[i], float).tolist()
+            row[f"{name}_energy_J"] = float(e_x[i])
+            row[f"{name}_gap_percent"] = float(gap_x[i])
+            row[f"{name}_feasible"] = bool(f_x[i])
+        stats[name] = {
+            "feasible": int(f_x.sum()),
+            "feasible_where_optimum_feasible": int((f_x & f_opt).sum()),
+            **_gap_stats(gap_x, f_x, f_opt),
+        }
+        return gap_x
+
+    if refined is not None:
+        B_r, C_r, report_r, refine_s, refine_report_s = refined
+        judged("refined", B_r, C_r, report_r)
+        stats["refined"].update(
+            iterations=h.refine_iterations,
+            learning_rate=h.refine_learning_rate,
+            gradient_samples=config.train.n_samples,
+        )
+        stats["timings_s"]["refined_policy_per_move"] = refine_s / m
+        stats["timings_s"]["refined_policy_and_report_per_move"] = refine_report_s / m
+    if k > 1:  # which head each move got (the solver's choice at the training's samples)
+        head = np.asarray(_best_head(grad_ev, u_heads, moves, config.policy.box, weight))
+        for i, row in enumerate(rows):
+            row["head"] = int(head[i])
+        stats["moves_per_head"] = np.bincount(head, minlength=k).tolist()
     stats["reference"] = _reference_check(config, moves, best, final_ev, grad_ev, log)
     return rows, stats
+
+
+def _gap_stats(gap: np.ndarray, feasible: np.ndarray, optimum_feasible: np.ndarray) -> dict:
+    """Mean, median, 90th percentile and max gap (%) over the moves where both are feasible."""
+    g = gap[feasible & optimum_feasible]
+    return {
+        "mean_gap_percent": _mean(g),
+        "median_gap_percent": _median(g),
+        "p90_gap_percent": float(np.percentile(g, 90)) if g.size else None,
+        "max_gap_percent": _max(g),
+    }
 
 
 def _reference_check(config, moves, best, final_ev, grad_ev, log) -> dict[str, Any]:
