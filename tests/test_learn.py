@@ -55,9 +55,7 @@ def tiny(**train) -> learn.LearnConfig:
 
 @pytest.mark.parametrize("box", learn.BOXES)
 def test_policy_outputs_stay_strictly_inside_the_box(box):
-    config = dataclasses.replace(
-        tiny(), policy=learn.PolicyConfig(hidden=(8, 8), box=box, heads=1)
-    )
+    config = dataclasses.replace(tiny(), policy=learn.PolicyConfig(hidden=(8, 8), box=box, heads=1))
     policy = learn.policy_of(config)
     net = policy.init(jax.random.PRNGKey(1), jnp.float32)
     # huge weights drive the sigmoids into saturation in both directions
