@@ -41,6 +41,7 @@ def policy_rate(policy, net, config, n: int, chunk: int, repeats: int, refine: i
         refine,
         learning_rate=config.heldout.refine_learning_rate,
         penalty_weight_J=config.train.penalty_weight_J,
+        final_evaluator=ev,
     )
     dtype = jnp.float64 if config.dtype == "float64" else jnp.float32
     chunk = min(chunk, n)

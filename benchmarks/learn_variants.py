@@ -122,7 +122,7 @@ def main() -> None:
     for n, lr in itertools.product(
         [int(x) for x in args.refine.split(",") if x], [float(x) for x in args.refine_lr.split(",")]
     ):
-        solve = jax.jit(learn.solver(policy, g_ev, n, learning_rate=lr))
+        solve = jax.jit(learn.solver(policy, g_ev, n, learning_rate=lr, final_evaluator=f_ev))
         rn = f_ev.report(*solve(net, moves), moves)
         e_n, f_n = np.asarray(rn.energy_J), np.asarray(rn.feasible)
         gn = (100 * (e_n - e_opt) / e_opt)[f_n & f_opt]

@@ -310,17 +310,26 @@ def noisy_net(policy, seed: int, scale: float = 0.5):
     return jax.tree.map(lambda x: x + scale * jax.random.normal(next(keys), x.shape), net)
 
 
-def per_head_objectives(policy, net, moves, ev) -> np.ndarray:
-    """(M, K) each head's constrained objective, one head at a time (the reference)."""
+def per_head_objectives(policy, net, moves, ev) -> tuple[np.ndarray, np.ndarray]:
+    """(M, K) each head's constrained objective and feasibility, one head at a time."""
     v = np.asarray(policy.raw_candidates(net, moves))
-    cols = []
+    cols, ok = [], []
     for k in range(v.shape[1]):
         u = np.clip(v[:, k], learn.INSIDE_MARGIN, 1 - learn.INSIDE_MARGIN)
         B, C = learn.box_coefficients(
             jnp.asarray(u[:, :7]), jnp.asarray(u[:, 7:]), moves.t_final_s, policy.config.box
         )
         cols.append(np.asarray(ev.objective(B, C, moves)))
-    return np.stack(cols, axis=1)
+        ok.append(np.asarray(ev.report(B, C, moves).feasible))
+    return np.stack(cols, axis=1), np.stack(ok, axis=1)
+
+
+def ranked_best(objective: np.ndarray, feasible: np.ndarray) -> np.ndarray:
+    """Index of the best candidate: feasible first, then the lowest objective."""
+    order = [
+        min(range(len(f)), key=lambda k: (not ok[k], f[k])) for f, ok in zip(objective, feasible)
+    ]
+    return np.array(order)
 
 
 def test_heads_train_on_their_best_candidate_and_the_solver_picks_it():
@@ -329,7 +338,7 @@ def test_heads_train_on_their_best_candidate_and_the_solver_picks_it():
     ev = learn.evaluator_for(config, config.train.n_samples)
     net = noisy_net(policy, 10)
     moves = config.moves.sample(jax.random.PRNGKey(12), 24, jnp.float32)
-    f = per_head_objectives(policy, net, moves, ev)
+    f, ok = per_head_objectives(policy, net, moves, ev)
     assert len(set(np.argmin(f, 1).tolist())) > 1  # the heads differ: several win somewhere
     for eps in (0.0, 0.3):
         loss = learn.training_loss(policy, ev, config.train.penalty_weight_J, wta_epsilon=eps)
@@ -344,7 +353,7 @@ def test_heads_train_on_their_best_candidate_and_the_solver_picks_it():
         assert np.all(w[:, loser] == 0) and np.any(w != 0)
     B, C = learn.solver(policy, ev)(net, moves)
     B_k, C_k = policy.candidates(net, moves)
-    pick = np.argmin(f, 1)
+    pick = ranked_best(f, ok)
     np.testing.assert_array_equal(np.asarray(B), np.asarray(B_k)[np.arange(24), pick])
     np.testing.assert_array_equal(np.asarray(C), np.asarray(C_k)[np.arange(24), pick])
     with pytest.raises(ValueError, match=r"3 heads.*learn\.solver"):
@@ -366,6 +375,16 @@ def test_solver_refines_any_batch_shape_and_one_head_is_the_policy():
     assert B1.shape == C1.shape == (2, 3, 7)
     before, after = ev.objective(B0, C0, moves), ev.objective(B1, C1, moves)
     assert np.all(np.asarray(after) < np.asarray(before)), (before, after)
+    # with a final check the refinement is kept only where it lowers the 1201-sample objective
+    final = learn.evaluator_for(config, params.N_SAMPLES)
+    kept = jax.jit(learn.solver(policy, ev, 25, learning_rate=0.02, final_evaluator=final))
+    B2, _ = kept(net, moves)
+    pairs = [(B0, C0), (B1, C1)]
+    f = np.stack([np.asarray(final.objective(B, C, moves)).ravel() for B, C in pairs], 1)
+    ok = np.stack([np.asarray(final.report(B, C, moves).feasible).ravel() for B, C in pairs], 1)
+    pick = ranked_best(f, ok)
+    expected = np.stack([np.asarray(B).reshape(6, 7) for B, _ in pairs], 1)[np.arange(6), pick]
+    np.testing.assert_allclose(np.asarray(B2).reshape(6, 7), expected, rtol=1e-6)
     u_B, u_C = learn.box_units(B1, C1, moves.t_final_s, "hull")
     assert np.all((np.asarray(u_B) >= -1e-4) & (np.asarray(u_B) <= 1 + 1e-4))
     assert np.all((np.asarray(u_C) >= 0) & (np.asarray(u_C) <= 1))

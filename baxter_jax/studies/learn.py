@@ -68,7 +68,7 @@ import optax
 from jax import Array
 
 from baxter_jax import params
-from baxter_jax.energy import Evaluator, Move, Task
+from baxter_jax.energy import Evaluator, Move, Task, constrained_objective
 from baxter_jax.optim import BoxProblem, load_state, multistart, save_state
 from baxter_jax.optim import run as run_optimizer
 from baxter_jax.physics.dynamics import BACKENDS
@@ -344,7 +344,7 @@ class HeldoutConfig(_Section):
     learning_rate: float = 0.02
     reference_moves: int = 2
     box_comparison_moves: int = 16
-    refine_iterations: int = 30
+    refine_iterations: int = 100
     refine_learning_rate: float = 0.01
 
     def __post_init__(self) -> None:
@@ -976,9 +976,9 @@ def optimize_moves(
     objective from there; gradients with ``evaluator``'s samples. ``initial``: (M, k, 14) more
     lanes (unit coordinates, u_B then u_C) that skip the relaxation (warm starts: the box
     centre, a policy's output); their starting points also stay candidates. The best candidate
-    of each move is chosen by its constrained objective under ``final_evaluator`` (1201
-    samples). Returns B, C (M, 7), objective_J (M,), u (M, 14), the best candidate's unit
-    coordinates, and lane (M,), its index: the ``starts`` uniform lanes, then the k warm lanes
+    of each move is chosen under ``final_evaluator`` (1201 samples): strictly feasible first,
+    then by its constrained objective. Returns B, C (M, 7), objective_J (M,), u (M, 14), the
+    best candidate's unit coordinates, and lane (M,), its index: the ``starts`` uniform lanes, then the k warm lanes
     after their iterations, then the k warm starting points as they were.
     """
     n_initial = 0 if initial is None else int(initial.shape[1])
@@ -1039,9 +1039,18 @@ def projected_adam(
     return jax.lax.scan(body, (u, tx.init(u)), None, length=iterations)[0][0]
 
 
+INFEASIBLE_J = 1e6  # added to an infeasible candidate's objective when candidates are ranked
+
+
 def _best_head(evaluator: Evaluator, u: Array, move: Move, box: str, weight: float) -> Array:
-    """(...) index of the candidate (u (..., K, 14)) of the lowest constrained objective."""
-    values = _lane_objectives(evaluator, u, _head_lanes(move), box, weight)
+    """(...) index of the best candidate (u (..., K, 14)) under ``evaluator``: a strictly
+    feasible one of the lowest energy where there is one, else the lowest constrained
+    objective (a small violation can cost less penalty than it saves energy, so the objective
+    alone may prefer an infeasible candidate)."""
+    B, C = box_coefficients(u[..., :N], u[..., N:], jnp.asarray(move.t_final_s)[..., None], box)
+    report = evaluator.report(B, C, _head_lanes(move))
+    values = constrained_objective(report, weight)
+    values = jnp.where(report.feasible, values, values + INFEASIBLE_J)
     return jnp.argmin(jnp.where(jnp.isfinite(values), values, jnp.inf), axis=-1)
 
 
@@ -1052,6 +1061,7 @@ def solver(
     *,
     learning_rate: float = 0.01,
     penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+    final_evaluator: Evaluator | None = None,
 ) -> Callable[[Any, Move], tuple[Array, Array]]:
     """solve(net, move) -> (B, C) (..., 7): the policy's trajectory for any batch of moves.
 
@@ -1061,7 +1071,10 @@ def solver(
     :func:`projected_adam` on the move's constrained objective from there, gradients under
     ``evaluator`` (an amortized warm start with a short per-move refinement: dearer than the
     policy alone, far cheaper than a per-move optimization; docs/learning.md measures the
-    trade). Pure: jit it, vmap it."""
+    trade). Candidates are ranked feasible first, then by the constrained objective.
+    ``final_evaluator`` (e.g. 1201 samples): the refined trajectory is kept only where it ranks
+    above the one it started from under it (a refinement on 201-sample gradients can end a
+    hair beyond a limit that only the finer samples see). Pure: jit it, vmap it."""
     box = policy.config.box
 
     def solve(net: Any, move: Move) -> tuple[Array, Array]:
@@ -1069,16 +1082,22 @@ def solver(
         if policy.config.heads > 1:
             best = _best_head(evaluator, u, move, box, penalty_weight_J)
             u = jnp.take_along_axis(u, best[..., None, None], axis=-2)
-        u = jax.lax.stop_gradient(u[..., 0, :]) if refine_iterations else u[..., 0, :]
-        u = projected_adam(
-            evaluator,
-            u,
-            move,
-            refine_iterations,
-            box=box,
-            learning_rate=learning_rate,
-            penalty_weight_J=penalty_weight_J,
-        )
+        u = u[..., 0, :]
+        if refine_iterations:
+            u0 = jax.lax.stop_gradient(u)
+            u = projected_adam(
+                evaluator,
+                u0,
+                move,
+                refine_iterations,
+                box=box,
+                learning_rate=learning_rate,
+                penalty_weight_J=penalty_weight_J,
+            )
+            if final_evaluator is not None:
+                both = jnp.stack([u0, u], axis=-2)
+                pick = _best_head(final_evaluator, both, move, box, penalty_weight_J)
+                u = jnp.take_along_axis(both, pick[..., None, None], axis=-2)[..., 0, :]
         return box_coefficients(u[..., :N], u[..., N:], move.t_final_s, box)
 
     return solve
@@ -1126,13 +1145,13 @@ def _solver(
         u = jnp.concatenate([u, jnp.clip(initial, 0.0, 1.0)], axis=1)
         values = _lane_objectives(final_evaluator, u, lanes, box, penalty_weight_J)
         values = jnp.where(jnp.isfinite(values), values, jnp.inf)
-        best = jnp.argmin(values, axis=1)
+        best = _best_head(final_evaluator, u, moves, box, penalty_weight_J)
         u_best = jnp.take_along_axis(u, best[:, None, None], axis=1)[:, 0]
         B, C = box_coefficients(u_best[:, :N], u_best[:, N:], moves.t_final_s, box)
         return {
             "B": B,
             "C": C,
-            "objective_J": jnp.min(values, axis=1),
+            "objective_J": jnp.take_along_axis(values, best[:, None], axis=1)[:, 0],
             "u": u_best,
             "lane": best,
         }
@@ -1279,6 +1298,7 @@ def evaluate_heldout(
                 refine_iterations,
                 learning_rate=h.refine_learning_rate,
                 penalty_weight_J=weight,
+                final_evaluator=final_ev,
             )
         )
         with_report = jax.jit(lambda net, moves: final_ev.report(*solve(net, moves), moves))
