@@ -69,11 +69,22 @@ def run(args: argparse.Namespace) -> int:
     with claim_results_dir(folder, "learn", resume=args.resume is not None):
         summary = run_learn(config, folder, resume=args.resume is not None, log=log)
     h = summary["heldout"]
+
+    def gap(stats: dict) -> str:
+        mean, median = stats["mean_gap_percent"], stats["median_gap_percent"]
+        return "no move feasible" if mean is None else f"{mean:.2f} % (median {median:.2f} %)"
+
     log(
-        f"{folder}: held-out mean gap {h['mean_gap_percent']} % over "
+        f"{folder}: held-out mean gap {gap(h)} over "
         f"{h['policy_feasible_where_optimum_feasible']} moves; policy feasible on "
         f"{h['policy_feasible']}/{h['moves']}, optimum on {h['optimum_feasible']}/{h['moves']}"
     )
+    if "refined" in h:
+        r = h["refined"]
+        log(
+            f"refined by {r['iterations']} projected-Adam steps: mean gap {gap(r)}, feasible "
+            f"on {r['feasible']}/{h['moves']}"
+        )
     if args.json:
         print(json.dumps({"out": str(folder), **summary}, indent=1))
     return 0
