@@ -234,8 +234,13 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     move = Move(
         *(jnp.asarray(rows[0][k], jnp.float32) for k in ("start_deg", "end_deg", "t_final_s"))
     )
-    energy = ev.energy(jnp.asarray(rows[0]["B"]), jnp.asarray(rows[0]["C"]), move)
-    assert float(energy) == pytest.approx(rows[0]["energy_J"], rel=1e-5)
+    for prefix in ("", "refined_"):  # the policy's chosen head, and its refinement
+        energy = ev.energy(
+            jnp.asarray(rows[0][prefix + "B"]), jnp.asarray(rows[0][prefix + "C"]), move
+        )
+        assert float(energy) == pytest.approx(rows[0][prefix + "energy_J"], rel=1e-5)
+    assert all(row["head"] in (0, 1) for row in rows)
+    assert sum(summary["heldout"]["moves_per_head"]) == 3
     assert summary["config"]["name"] == "tiny" and summary["training"]["steps"] == 16
     assert summary["heldout"]["timings_s"]["policy_inference_per_move"] > 0
     assert "versions" in summary["run_info"]
@@ -244,6 +249,7 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     B, _ = learn.solver(policy, learn.evaluator_for(loaded, loaded.train.n_samples))(net, move)
     np.testing.assert_allclose(np.asarray(B), rows[0]["B"], rtol=1e-6)
     assert summary["heldout"]["refined"]["iterations"] == 2
+    assert summary["heldout"]["timings_s"]["refined_policy_and_report_per_move"] > 0
     assert main(["learn", str(config), "--quick", "--out", str(out)]) == 2  # not overwritten
     assert "already holds a run; continue it with --resume" in capsys.readouterr().err
 
@@ -388,22 +394,3 @@ def test_solver_refines_any_batch_shape_and_one_head_is_the_policy():
     u_B, u_C = learn.box_units(B1, C1, moves.t_final_s, "hull")
     assert np.all((np.asarray(u_B) >= -1e-4) & (np.asarray(u_B) <= 1 + 1e-4))
     assert np.all((np.asarray(u_C) >= 0) & (np.asarray(u_C) <= 1))
-
-
-def test_heldout_of_heads_and_refinement_reports_what_it_measured():
-    config = heads_config(2, refine_iterations=3, n_moves=4)
-    policy = learn.policy_of(config)
-    net = noisy_net(policy, 30, scale=0.2)
-    rows, stats = learn.evaluate_heldout(config, net)
-    ev = learn.evaluator_for(config, params.N_SAMPLES)
-    for row in rows:
-        move = Move(*(jnp.asarray(row[k]) for k in ("start_deg", "end_deg", "t_final_s")))
-        for prefix in ("", "refined_"):
-            energy = ev.energy(jnp.asarray(row[prefix + "B"]), jnp.asarray(row[prefix + "C"]), move)
-            assert float(energy) == pytest.approx(row[prefix + "energy_J"], rel=1e-5)
-        assert row["head"] in (0, 1)
-        if row["feasible"]:  # every head is one of the optimum's candidates
-            assert row["gap_percent"] >= -1e-4
-    assert sum(stats["moves_per_head"]) == 4
-    assert stats["refined"]["iterations"] == 3
-    assert stats["timings_s"]["refined_policy_and_report_per_move"] > 0

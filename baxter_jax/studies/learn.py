@@ -1290,7 +1290,9 @@ def evaluate_heldout(
     h, weight = config.heldout, config.train.penalty_weight_J
 
     def timed_solver(refine_iterations: int) -> tuple[Array, Array, Any, float, float]:
-        """(B, C, 1201-sample report, s per batch for (B, C), s with the report)."""
+        """(B, C, 1201-sample report, s per batch for (B, C), s with the report); a refined
+        solver is timed with its report only (one compilation less: the report is a small
+        part of a refinement's cost), its time alone NaN (and not reported)."""
         solve = jax.jit(
             solver(
                 policy,
@@ -1301,9 +1303,16 @@ def evaluate_heldout(
                 final_evaluator=final_ev,
             )
         )
-        with_report = jax.jit(lambda net, moves: final_ev.report(*solve(net, moves), moves))
-        (B, C), solve_s = _timed(lambda: solve(net, moves), repeats=10 if refine_iterations else 3)
-        report, report_s = _timed(lambda: with_report(net, moves), repeats=3)
+
+        @jax.jit
+        def with_report(net: Any, moves: Move) -> tuple[Array, Array, Any]:
+            B, C = solve(net, moves)
+            return B, C, final_ev.report(B, C, moves)
+
+        (B, C, report), report_s = _timed(lambda: with_report(net, moves), repeats=3)
+        solve_s = math.nan
+        if not refine_iterations:
+            _, solve_s = _timed(lambda: solve(net, moves), repeats=10)
         return B, C, report, solve_s, report_s
 
     B, C, report, infer_s, infer_report_s = timed_solver(0)
@@ -1395,14 +1404,13 @@ def evaluate_heldout(
         return gap_x
 
     if refined is not None:
-        B_r, C_r, report_r, refine_s, refine_report_s = refined
+        B_r, C_r, report_r, _, refine_report_s = refined
         judged("refined", B_r, C_r, report_r)
         stats["refined"].update(
             iterations=h.refine_iterations,
             learning_rate=h.refine_learning_rate,
             gradient_samples=config.train.n_samples,
         )
-        stats["timings_s"]["refined_policy_per_move"] = refine_s / m
         stats["timings_s"]["refined_policy_and_report_per_move"] = refine_report_s / m
     if k > 1:  # which head each move got (the solver's choice at the training's samples)
         head = np.asarray(_best_head(grad_ev, u_heads, moves, config.policy.box, weight))
