@@ -31,6 +31,13 @@ learning.md), never crossed (also in float32), and a small quadratic penalty on 
 excess keeps the logits from running away beyond it. ``"sigmoid"``: ``m + (1 - 2 m)
 sigmoid(z)``, whose gradient vanishes towards the bounds.
 
+**Several heads** (``policy.heads = K``, default 8): the network proposes K candidate
+trajectories per move and is trained on the relaxed winner-takes-all objective (the best
+candidate's, plus a small share of their mean), so near-equal alternative solutions can live
+in different heads instead of being averaged; :func:`solver` keeps a move's best candidate
+(feasible first, then the lowest objective, at the training's samples) and can refine it by a
+few projected-Adam steps on the move's own objective (:func:`projected_adam`).
+
 **Distillation** (off by default, ``train.distill_*``): per-move solutions from the box
 centre, computed in batch by :func:`optimize_moves`, regressed on before the objective
 training.
@@ -38,9 +45,9 @@ training.
 **The per-move optimum** (:func:`optimize_moves`): a batched multistart projected Adam in the
 same box, all (move, start) lanes at once under one ``jit``: uniform starts in the box, the
 energy alone first (the relaxation, as the project's multistart does), then the constrained
-objective from there; on held-out moves two warm lanes more (the box centre and the policy's
-own output, strict objective only), and their starting points stay candidates; the best
-candidate per move by its constrained objective at 1201 samples. So the optimum is never a
+objective from there; on held-out moves warm lanes more (the box centre and every head's
+output, strict objective only), and their starting points stay candidates; the best
+candidate per move at 1201 samples, strictly feasible first, then by its constrained objective. So the optimum is never a
 weaker point than the policy's, and a feasible policy's gap is >= 0.
 :func:`reference_optimum` runs the project's multistart (:mod:`baxter_jax.optim.multistart`,
 the runner's default budget for ``strict``) on one move, to measure the batched optimizer's gap.
@@ -978,8 +985,8 @@ def optimize_moves(
     centre, a policy's output); their starting points also stay candidates. The best candidate
     of each move is chosen under ``final_evaluator`` (1201 samples): strictly feasible first,
     then by its constrained objective. Returns B, C (M, 7), objective_J (M,), u (M, 14), the
-    best candidate's unit coordinates, and lane (M,), its index: the ``starts`` uniform lanes, then the k warm lanes
-    after their iterations, then the k warm starting points as they were.
+    best candidate's unit coordinates, and lane (M,), its index: the ``starts`` uniform lanes,
+    then the k warm lanes after their iterations, then the k warm starting points as they were.
     """
     n_initial = 0 if initial is None else int(initial.shape[1])
     if starts + n_initial < 1:
