@@ -1530,12 +1530,25 @@ def _figures(folder: Path, state: dict[str, Any], rows: list[dict[str, Any]]) ->
     fig.savefig(folder / "training_curve.png", dpi=120)
     plt.close(fig)
 
-    gaps = [r["gap_percent"] for r in rows if r["feasible"] and r["optimum_feasible"]]
+    def gaps(prefix: str) -> list[float]:
+        return [
+            r[prefix + "gap_percent"]
+            for r in rows
+            if r[prefix + "feasible"] and r["optimum_feasible"]
+        ]
+
+    series = [("policy", gaps(""))]
+    if rows and "refined_gap_percent" in rows[0]:
+        series.append(("policy refined", gaps("refined_")))
+    values = [g for _, g in series for g in g]
+    bins = np.histogram_bin_edges(values or [0.0], bins=max(5, min(40, len(values) // 3 or 1)))
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.hist(gaps, bins=max(5, min(40, len(gaps) // 3 or 1)))
-    ax.set_xlabel("policy energy gap to the per-move optimum (%)")
+    for label, g in series:
+        ax.hist(g, bins=bins, alpha=0.6, label=f"{label} ({len(g)} moves)")
+    ax.set_xlabel("energy gap to the per-move optimum (%)")
     ax.set_ylabel("held-out moves (count)")
-    ax.set_title(f"{len(gaps)} held-out moves, both feasible")
+    ax.set_title(f"{len(rows)} held-out moves, where both trajectories are feasible")
+    ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(folder / "gap_histogram.png", dpi=120)
