@@ -12,6 +12,7 @@ import pytest
 
 from baxter_jax import Move, learn, params
 from baxter_jax.cli.app import main
+from baxter_jax.energy import constrained_objective
 
 ROOT = Path(__file__).resolve().parents[1]
 HELDOUT_FIELDS = {
@@ -379,17 +380,18 @@ def test_solver_refines_any_batch_shape_and_one_head_is_the_policy():
     np.testing.assert_array_equal(np.asarray(C0), np.asarray(C))
     B1, C1 = jax.jit(learn.solver(policy, ev, 25, learning_rate=0.02))(net, moves)
     assert B1.shape == C1.shape == (2, 3, 7)
-    before, after = ev.objective(B0, C0, moves), ev.objective(B1, C1, moves)
-    assert np.all(np.asarray(after) < np.asarray(before)), (before, after)
-    # with a final check the refinement is kept only where it lowers the 1201-sample objective
+    # the start and the refined trajectory of every move, judged in one compiled call each
+    B01, C01 = jnp.stack([B0, B1]), jnp.stack([C0, C1])  # (2, 2, 3, 7)
+    before, after = np.asarray(jax.jit(ev.objective)(B01, C01, moves))
+    assert np.all(after < before), (before, after)
+    # with a final check the refinement is kept where it ranks above its start at 1201 samples
     final = learn.evaluator_for(config, params.N_SAMPLES)
     kept = jax.jit(learn.solver(policy, ev, 25, learning_rate=0.02, final_evaluator=final))
     B2, _ = kept(net, moves)
-    pairs = [(B0, C0), (B1, C1)]
-    f = np.stack([np.asarray(final.objective(B, C, moves)).ravel() for B, C in pairs], 1)
-    ok = np.stack([np.asarray(final.report(B, C, moves).feasible).ravel() for B, C in pairs], 1)
-    pick = ranked_best(f, ok)
-    expected = np.stack([np.asarray(B).reshape(6, 7) for B, _ in pairs], 1)[np.arange(6), pick]
+    report = jax.jit(final.report)(B01, C01, moves)
+    f = np.asarray(constrained_objective(report, params.PENALTY_WEIGHT_J)).reshape(2, 6).T
+    pick = ranked_best(f, np.asarray(report.feasible).reshape(2, 6).T)
+    expected = np.asarray(B01).reshape(2, 6, 7)[pick, np.arange(6)]
     np.testing.assert_allclose(np.asarray(B2).reshape(6, 7), expected, rtol=1e-6)
     u_B, u_C = learn.box_units(B1, C1, moves.t_final_s, "hull")
     assert np.all((np.asarray(u_B) >= -1e-4) & (np.asarray(u_B) <= 1 + 1e-4))
