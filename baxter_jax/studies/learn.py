@@ -47,8 +47,9 @@ same box, all (move, start) lanes at once under one ``jit``: uniform starts in t
 energy alone first (the relaxation, as the project's multistart does), then the constrained
 objective from there; on held-out moves warm lanes more (the box centre and every head's
 output, strict objective only), and their starting points stay candidates; the best
-candidate per move at 1201 samples, strictly feasible first, then by its constrained objective. So the optimum is never a
-weaker point than the policy's, and a feasible policy's gap is >= 0.
+candidate per move at 1201 samples, strictly feasible first, then by its constrained
+objective. So the optimum is never a weaker point than the policy's, and a feasible policy's
+gap is >= 0.
 :func:`reference_optimum` runs the project's multistart (:mod:`baxter_jax.optim.multistart`,
 the runner's default budget for ``strict``) on one move, to measure the batched optimizer's gap.
 """
@@ -1049,16 +1050,25 @@ def projected_adam(
 INFEASIBLE_J = 1e6  # added to an infeasible candidate's objective when candidates are ranked
 
 
-def _best_head(evaluator: Evaluator, u: Array, move: Move, box: str, weight: float) -> Array:
-    """(...) index of the best candidate (u (..., K, 14)) under ``evaluator``: a strictly
-    feasible one of the lowest energy where there is one, else the lowest constrained
-    objective (a small violation can cost less penalty than it saves energy, so the objective
-    alone may prefer an infeasible candidate)."""
+def _ranked(
+    evaluator: Evaluator, u: Array, move: Move, box: str, weight: float
+) -> tuple[Array, Array]:
+    """((...) index of the best candidate of u (..., K, 14) under ``evaluator``, (..., K) their
+    constrained objectives, inf where not finite). The best is a strictly feasible candidate
+    of the lowest energy where there is one, else the lowest constrained objective (a small
+    violation can cost less penalty than it saves energy, so the objective alone may prefer
+    an infeasible candidate). One report of the candidates serves both."""
     B, C = box_coefficients(u[..., :N], u[..., N:], jnp.asarray(move.t_final_s)[..., None], box)
     report = evaluator.report(B, C, _head_lanes(move))
     values = constrained_objective(report, weight)
-    values = jnp.where(report.feasible, values, values + INFEASIBLE_J)
-    return jnp.argmin(jnp.where(jnp.isfinite(values), values, jnp.inf), axis=-1)
+    values = jnp.where(jnp.isfinite(values), values, jnp.inf)
+    ranked = jnp.where(report.feasible, values, values + INFEASIBLE_J)
+    return jnp.argmin(ranked, axis=-1), values
+
+
+def _best_head(evaluator: Evaluator, u: Array, move: Move, box: str, weight: float) -> Array:
+    """(...) index of the best candidate of u (..., K, 14) under ``evaluator`` (:func:`_ranked`)."""
+    return _ranked(evaluator, u, move, box, weight)[0]
 
 
 def solver(
@@ -1150,9 +1160,7 @@ def _solver(
         u = stage(u, lanes, strict_iterations, relaxed=False)
         # the warm lanes' starting points stay candidates: never a weaker point than a warm start
         u = jnp.concatenate([u, jnp.clip(initial, 0.0, 1.0)], axis=1)
-        values = _lane_objectives(final_evaluator, u, lanes, box, penalty_weight_J)
-        values = jnp.where(jnp.isfinite(values), values, jnp.inf)
-        best = _best_head(final_evaluator, u, moves, box, penalty_weight_J)
+        best, values = _ranked(final_evaluator, u, moves, box, penalty_weight_J)
         u_best = jnp.take_along_axis(u, best[:, None, None], axis=1)[:, 0]
         B, C = box_coefficients(u_best[:, :N], u_best[:, N:], moves.t_final_s, box)
         return {
@@ -1540,7 +1548,7 @@ def _figures(folder: Path, state: dict[str, Any], rows: list[dict[str, Any]]) ->
     series = [("policy", gaps(""))]
     if rows and "refined_gap_percent" in rows[0]:
         series.append(("policy refined", gaps("refined_")))
-    values = [g for _, g in series for g in g]
+    values = [x for _, g in series for x in g]
     bins = np.histogram_bin_edges(values or [0.0], bins=max(5, min(40, len(values) // 3 or 1)))
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, g in series:
