@@ -457,6 +457,47 @@ def _s0_hinge(dE_dB: Array) -> Array:
     return jnp.maximum(jnp.max(g[1:]) - g[0], 0.0) / g[0]
 
 
+def _least_squares(torque, base, box, target, scales, weights: Weights, n_samples: int, pg_ref):
+    """The identification's residuals ``r(z, mask, bounded)`` and their Jacobian ``dr/dz``."""
+    second_order = weights.stationarity > 0 or weights.s0 > 0
+
+    def energy_residuals(model):
+        e = _energies_only(model, torque, n_samples)[:3]
+        return (e - target) / target / weights.energy_tol
+
+    def distance_residuals(model):
+        return math.sqrt(weights.distance) * (model.flat - base.flat) / scales
+
+    def residuals(z, mask, bounded):
+        model = _unconstrained_to_model(z, mask, bounded, base, box)
+        if not second_order:
+            return jnp.concatenate([energy_residuals(model), distance_residuals(model)])
+        out = study_results(model, torque, n_samples)
+        e = out["energy_J"]
+        pg = jnp.linalg.norm(out["projected_gradient"]) / pg_ref
+        return jnp.concatenate(
+            [
+                (e - target) / target / weights.energy_tol,
+                distance_residuals(model),
+                math.sqrt(weights.stationarity) * pg[None],
+                math.sqrt(weights.s0) * _s0_hinge(out["dE_dB_nominal"])[None],
+            ]
+        )
+
+    def jacobian(z, mask, bounded):
+        """d residuals / dz. The 3 energy rows by reverse mode (3 passes back through the
+        dynamics instead of one forward pass per parameter, 43), the cheap distance rows
+        forward; with the second-order terms, all of it forward."""
+        if second_order:
+            return jax.jacfwd(residuals)(z, mask, bounded)
+        to_model = lambda z: _unconstrained_to_model(z, mask, bounded, base, box)
+        rows_e = jax.jacrev(lambda z: energy_residuals(to_model(z)))(z)
+        rows_d = jax.jacfwd(lambda z: distance_residuals(to_model(z)))(z)
+        return jnp.concatenate([rows_e, rows_d])
+
+    return residuals, jacobian
+
+
 def identify(
     families: Sequence[str] | dict[str, Any] = tuple(FAMILIES),
     *,
@@ -476,8 +517,8 @@ def identify(
     ``ModelParams.flat``), unbounded. Solves the nonlinear least squares of the residual vector
     [relative energy residuals / ``weights.energy_tol`` (3), sqrt(weights.distance) times the
     scaled parameter changes of :func:`distance` (43), optionally the stationarity and S0 terms]
-    by Levenberg-Marquardt (exact Jacobians by ``jax.jacfwd``, fixed iterations, vmapped over
-    ``n_starts`` starts: ours and random points of the plausible ranges) on unconstrained
+    by Levenberg-Marquardt (exact Jacobians, the energy rows by reverse mode; fixed iterations,
+    vmapped over ``n_starts`` starts: ours and random points of the plausible ranges) on unconstrained
     variables that keep every model valid (:func:`_unconstrained_to_model`). One compilation
     serves every family (the free entries are a traced mask). ``fits``: every energy within
     ``fit_tolerance_J``; ``plausible``: fits, valid and inside :data:`RANGES`.
@@ -501,24 +542,9 @@ def identify(
     scales = jnp.concatenate(
         [jnp.full(int(np.prod(shape)), _SCALES[name]) for name, shape in parametric.FIELDS]
     )
-    second_order = weights.stationarity > 0 or weights.s0 > 0
-
-    def residuals(z, mask, bounded):
-        model = _unconstrained_to_model(z, mask, bounded, base, box)
-        if second_order:
-            out = study_results(model, torque, n_samples)
-            e = out["energy_J"]
-        else:
-            e = _energies_only(model, torque, n_samples)[:3]
-        parts = [
-            (e - target) / target / weights.energy_tol,
-            math.sqrt(weights.distance) * (model.flat - base.flat) / scales,
-        ]
-        if second_order:
-            pg = jnp.linalg.norm(out["projected_gradient"]) / pg_ref
-            parts.append(math.sqrt(weights.stationarity) * pg[None])
-            parts.append(math.sqrt(weights.s0) * _s0_hinge(out["dE_dB_nominal"])[None])
-        return jnp.concatenate(parts)
+    residuals, jacobian = _least_squares(
+        torque, base, box, target, scales, weights, n_samples, pg_ref
+    )
 
     def cost(z, mask, bounded):
         r = residuals(z, mask, bounded)
@@ -531,7 +557,7 @@ def identify(
         def step(carry, _):
             z, lam, c = carry
             r = residuals(z, mask, bounded)
-            jac = jax.jacfwd(residuals)(z, mask, bounded) * mask
+            jac = jacobian(z, mask, bounded) * mask
             jtj = jac.T @ jac
             diag = jnp.where(mask, jnp.diag(jtj), 1.0)
             delta = -jnp.linalg.solve(jtj + lam * jnp.diag(diag) + 1e-12 * eye, jac.T @ r)
