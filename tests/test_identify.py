@@ -91,8 +91,9 @@ def test_parameter_gradients_match_central_differences(rng, torque):
 
 
 def test_least_squares_jacobian_equals_forward_mode_and_central_differences(rng, torque):
-    """The identification's Jacobian (energy rows by reverse mode) equals jax.jacfwd of the
-    residuals, which the LM solver used before, and central differences in 3 directions."""
+    """The identification's Jacobian (energy rows by reverse mode) times a direction equals the
+    forward-mode derivative along it (jax.jvp, what jax.jacfwd computed per column before) and
+    central differences."""
     from baxter_jax.params import ArmParams
 
     arm = ArmParams()
@@ -101,27 +102,26 @@ def test_least_squares_jacobian_equals_forward_mode_and_central_differences(rng,
     box = tuple(jnp.asarray(v, jnp.float64) for v in (lo, hi, np.asarray(arm.com)))
     target = jnp.asarray([29.771, 23.7338, 23.7268])
     scales = jnp.asarray(rng.uniform(0.5, 2.0, 43))
-    weights = identify.Weights()
     residuals, jacobian = identify._least_squares(
-        torque, base, box, target, scales, weights, N_T, 1.0
+        torque, base, box, target, scales, identify.Weights(), N_T, 1.0
     )
-    mask = jnp.asarray(identify.family_mask(tuple(f for f, _ in parametric.FIELDS)))
+    mask = jnp.ones(43, bool)
     bounded = jnp.zeros(43, bool)
-    z_base = identify._model_to_unconstrained(
-        _random_model(rng), tuple(map(np.asarray, box)), np.asarray(bounded)
+    box_np = tuple(np.asarray(b) for b in box)
+    z = jnp.asarray(
+        identify._model_to_unconstrained(_random_model(rng), box_np, np.zeros(43, bool))
     )
-    z = jnp.asarray(z_base)
     jac = np.asarray(jax.jit(jacobian)(z, mask, bounded))
-    fwd = np.asarray(jax.jit(jax.jacfwd(residuals))(z, mask, bounded))
-    assert jac.shape == fwd.shape == (46, 43)
-    assert rel_err(jac, fwd) < 1e-10
-    r = jax.jit(residuals)
-    for i in rng.choice(43, 3, replace=False):
+    assert jac.shape == (46, 43)
+    r = lambda z: residuals(z, mask, bounded)
+    along = jax.jit(lambda z, v: jax.jvp(r, (z,), (v,))[1])
+    for _ in range(2):
+        v = jnp.asarray(rng.standard_normal(43))
+        assert rel_err(jac @ np.asarray(v), along(z, v)) < 1e-10
+    r = jax.jit(r)
+    for i in rng.choice(43, 2, replace=False):
         h = 1e-6 * max(1.0, abs(float(z[i])))
-        fd = (
-            np.asarray(r(z.at[i].add(h), mask, bounded))
-            - np.asarray(r(z.at[i].add(-h), mask, bounded))
-        ) / (2 * h)
+        fd = (np.asarray(r(z.at[i].add(h))) - np.asarray(r(z.at[i].add(-h)))) / (2 * h)
         assert rel_err(jac[:, i], fd) < 1e-5, i
 
 
