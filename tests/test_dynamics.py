@@ -8,6 +8,8 @@ import pytest
 from conftest import rel_err
 
 from baxter_jax import ArmParams, cpu_compiler_options, mj_model, torque_fn
+from baxter_jax.physics import rnea
+from baxter_jax.physics.dynamics import rnea_torque_fn
 
 N_STATES = 64
 
@@ -89,6 +91,40 @@ def test_backends_agree_with_damping_armature_and_another_spring(rng, backend):
     ref = _c_inverse(mj_model(arm), q, qd, qdd)
     tau = np.asarray(jax.jit(torque_fn(backend, arm, jnp.float64))(q, qd, qdd))
     assert max(rel_err(tau[i], ref[i]) for i in range(8)) <= 1e-10
+
+
+def _link7_com_at(x: float, y: float) -> ArmParams:
+    com = np.asarray(ArmParams().com)
+    com[6, :2] = x, y
+    return ArmParams().replace(com=tuple(map(tuple, com)))
+
+
+def test_repeated_inertial_numbers_are_found_in_the_dtype():
+    def repeat(arm, dtype):
+        return rnea.inertial_numbers_repeat(rnea.chain_from_model(mj_model(arm)), dtype)
+
+    assert not repeat(ArmParams(), np.float32)
+    assert repeat(_link7_com_at(-0.05, -0.05), np.float64)
+    close = _link7_com_at(-0.05, -0.05 * (1 + 1e-9))  # equal once rounded to float32
+    assert repeat(close, np.float32)
+    assert not repeat(close, np.float64)
+
+
+def test_repeated_inertial_numbers_reach_xla_opaque_with_the_same_torques(rng):
+    """A model with two equal inertial numbers (the identified fits' box corners): its numbers
+    go behind an optimization barrier, and the torques stay C MuJoCo's and the constants'."""
+    arm = _link7_com_at(-0.05, -0.05)
+    q, qd, qdd = _states(rng, 16)
+    hidden = jax.jit(torque_fn("rnea", arm, jnp.float64))
+    folded = jax.jit(rnea_torque_fn(arm, jnp.float64, hide_repeated=False))
+    assert "optimization_barrier" in hidden.lower(q, qd, qdd).as_text()
+    assert "optimization_barrier" not in folded.lower(q, qd, qdd).as_text()
+    study = jax.jit(torque_fn("rnea", ArmParams(), jnp.float64))
+    assert "optimization_barrier" not in study.lower(q, qd, qdd).as_text()
+    ref = _c_inverse(mj_model(arm), q, qd, qdd)
+    tau, tau_folded = np.asarray(hidden(q, qd, qdd)), np.asarray(folded(q, qd, qdd))
+    assert max(rel_err(tau[i], ref[i]) for i in range(16)) <= 1e-10
+    assert max(rel_err(tau[i], tau_folded[i]) for i in range(16)) <= 1e-13
 
 
 def test_unknown_backend():

@@ -130,14 +130,22 @@ def lagrange_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
     return jnp.vectorize(torque, signature="(n),(n),(n)->(n)")
 
 
-def rnea_torque_fn(arm: ArmParams, dtype) -> TorqueFn:
-    """Fused recursive Newton-Euler on the compiled MJCF model: qfrc_inverse for (..., 7) states."""
+def rnea_torque_fn(arm: ArmParams, dtype, *, hide_repeated: bool = True) -> TorqueFn:
+    """Fused recursive Newton-Euler on the compiled MJCF model: qfrc_inverse for (..., 7) states.
+
+    The model's numbers are constants of the program, except where two inertial numbers are
+    equal in ``dtype``: those models get them as opaque values (:func:`rnea.opaque_inertia`),
+    which keeps XLA:CPU from a loop 10-14 times slower (``hide_repeated=False``: constants
+    always, for benchmarks/equal_constants.py).
+    """
     chain = rnea.chain_from_model(mj_model(arm))
+    hide = hide_repeated and rnea.inertial_numbers_repeat(chain, dtype)
 
     def torque(q: Array, qd: Array, qdd: Array) -> Array:
         q, qd, qdd = jnp.broadcast_arrays(q, qd, qdd)
         columns = [[x[..., j] for j in range(x.shape[-1])] for x in (q, qd, qdd)]
-        tau = rnea.inverse_dynamics(chain, *columns, jnp.cos, jnp.sin)
+        model = rnea.opaque_inertia(chain, dtype) if hide else chain
+        tau = rnea.inverse_dynamics(model, *columns, jnp.cos, jnp.sin)
         shape = q.shape[:-1]
         return jnp.stack([jnp.broadcast_to(jnp.asarray(t, dtype), shape) for t in tau], axis=-1)
 

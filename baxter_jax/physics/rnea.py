@@ -1,7 +1,8 @@
 """A fused recursive Newton-Euler inverse dynamics for the arm's serial chain of hinges.
 
 Every kinematic and inertial number is read from the compiled MuJoCo model (the MJCF asset stays the
-single source of truth) and folded into the computation as a constant. The recursion is written in
+single source of truth) and folded into the computation as a constant (a model with two equal
+inertial numbers gets those as opaque values, :func:`opaque_inertia`). The recursion is written in
 scalar arithmetic on arrays of any shape (a vector is a tuple of 3 arrays, a rotation a 3x3 tuple),
 with exact zeros and ones of the constants skipped, so XLA sees one long elementwise graph that it
 fuses into a few kernels: no (candidates x time x links) intermediate has to reach device memory,
@@ -18,6 +19,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax import Array
@@ -207,6 +210,80 @@ def chain_from_model(m: mujoco.MjModel) -> Chain:
             )
         )
     return Chain(links=tuple(links), gravity=_clean(m.opt.gravity), springs=tuple(springs))
+
+
+def _inertial_slots(chain: Chain):
+    """The chain's nonzero inertial numbers, and per link and spring where each one goes.
+
+    A slot is an index into the numbers, or None where the number is an exact zero;
+    an inertia's lower triangle shares the upper triangle's slots (the matrix is symmetric).
+    """
+    numbers: list[float] = []
+
+    def take(x: float) -> int | None:
+        if x == 0:
+            return None
+        numbers.append(float(x))
+        return len(numbers) - 1
+
+    def symmetric(m: Mat):
+        upper = {(i, j): take(m[i][j]) for i in range(3) for j in range(i, 3)}
+        return tuple(tuple(upper[min(i, j), max(i, j)] for j in range(3)) for i in range(3))
+
+    links = [
+        (
+            take(link.mass),
+            tuple(take(x) for x in link.com),
+            symmetric(link.inertia),
+            take(link.damping),
+            take(link.armature),
+        )
+        for link in chain.links
+    ]
+    springs = [take(sp.stiffness) for sp in chain.springs]
+    return numbers, links, springs
+
+
+def inertial_numbers_repeat(chain: Chain, dtype) -> bool:
+    """Whether two of the chain's nonzero inertial numbers are equal in ``dtype``."""
+    numbers = np.asarray(_inertial_slots(chain)[0], dtype)
+    return np.unique(numbers).size < numbers.size
+
+
+def opaque_inertia(chain: Chain, dtype) -> Chain:
+    """The chain with its nonzero inertial numbers as one ``dtype`` array behind an optimization barrier.
+
+    Call it inside the traced function. The masses, centres of mass, inertias, damping, armature
+    and spring stiffness then reach XLA as values it cannot see, not as constants it folds: the
+    same numbers, with the products of two of them rounded in another order (torques equal to
+    rounding). XLA:CPU emits a loop 10-14 times slower for a model where two of these constants
+    are equal and its common-subexpression pass merges their products (docs/numerics.md, "Equal
+    constants"); :func:`inertial_numbers_repeat` says when. Exact zeros stay the constant 0, so
+    the graph still skips them; the kinematic numbers stay constants.
+    """
+    numbers, link_slots, spring_slots = _inertial_slots(chain)
+    if not numbers:
+        return chain
+    values = jax.lax.optimization_barrier(jnp.asarray(numbers, dtype))
+
+    def get(k: int | None) -> Scalar:
+        return 0.0 if k is None else values[k]
+
+    links = tuple(
+        dataclasses.replace(
+            link,
+            mass=get(mass),
+            com=tuple(get(k) for k in com),
+            inertia=tuple(tuple(get(k) for k in row) for row in inertia),
+            damping=get(damping),
+            armature=get(armature),
+        )
+        for link, (mass, com, inertia, damping, armature) in zip(chain.links, link_slots)
+    )
+    springs = tuple(
+        dataclasses.replace(sp, stiffness=get(k)) for sp, k in zip(chain.springs, spring_slots)
+    )
+    return dataclasses.replace(chain, links=links, springs=springs)
 
 
 def _axis_rotation(axis: Vec, c: Array, s: Array) -> Mat:
