@@ -2,12 +2,17 @@
 
     python benchmarks/learn.py [--config experiments/learn.toml] [--policy RESULTS_DIR]
                                [--batches 10000,100000,1000000] [--refine 0,30] [--chunk N]
+                               [--choice-samples 201,101] [--fallback 0.015625]
                                [--repeats 3] [--out DIR]
 
 For each batch size N: N random moves from the config's distribution (drawn on the device),
-the policy's (B, C) (`learn.solver`: with K heads the best of the K candidates by the
-constrained objective at the training's samples; `--refine R` adds rows with R steps of
-projected Adam from there) and `Evaluator.report` at 1201 samples (energy and strict feasibility),
+the policy's (B, C) and their `Evaluator.report` at 1201 samples (energy and strict
+feasibility). Without refinement that is `learn.policy_report`: with K heads the best of the K
+candidates (feasible first, then the constrained objective) on `--choice-samples` samples (default
+the training's), and a second look on the fine grid for up to `--fallback` of the moves where the
+chosen head is not feasible at 1201 samples. `--refine R` adds rows of `learn.solver`: the head
+chosen at the training's samples, then R steps of projected Adam. The rows of one run share
+their moves (the same keys), so their mean energies compare directly. All of it runs
 as `lax.map` over chunks of `--chunk` moves (default: the evaluator's chunk size for the
 device) inside one `jit`. Timed after a warm-up call (compile time reported apart), best of
 `--repeats`. Parameters: a trained run's `params.npz` (`--policy`) or, without it, a fresh
@@ -32,17 +37,38 @@ from baxter_jax.util.info import run_info
 from baxter_jax.util.io import write_json_atomic
 
 
-def policy_rate(policy, net, config, n: int, chunk: int, repeats: int, refine: int = 0) -> dict:
+def policy_rate(
+    policy,
+    net,
+    config,
+    n: int,
+    chunk: int,
+    repeats: int,
+    refine: int = 0,
+    choice_samples: int | None = None,
+    fallback: float = 0.0,
+) -> dict:
     """Moves/s of policy + report for n moves in chunks of `chunk` (n rounded up to chunks)."""
     ev = learn.evaluator_for(config, params.N_SAMPLES)
-    solve = learn.solver(
-        policy,
-        learn.evaluator_for(config, config.train.n_samples),
-        refine,
-        learning_rate=config.heldout.refine_learning_rate,
-        penalty_weight_J=config.train.penalty_weight_J,
-        final_evaluator=ev,
-    )
+    weight = config.train.penalty_weight_J
+    choice_samples = choice_samples or config.train.n_samples
+    if refine:
+        solve = learn.solver(
+            policy,
+            learn.evaluator_for(config, config.train.n_samples),
+            refine,
+            learning_rate=config.heldout.refine_learning_rate,
+            penalty_weight_J=weight,
+            final_evaluator=ev,
+        )
+    else:
+        solve_report = learn.policy_report(
+            policy,
+            learn.evaluator_for(config, choice_samples),
+            ev,
+            penalty_weight_J=weight,
+            fallback_fraction=fallback,
+        )
     dtype = jnp.float64 if config.dtype == "float64" else jnp.float32
     chunk = min(chunk, n)
     n_chunks = math.ceil(n / chunk)
@@ -53,8 +79,11 @@ def policy_rate(policy, net, config, n: int, chunk: int, repeats: int, refine: i
         stacked = jax.tree.map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]), moves)
 
         def one(m: Move):
-            B, C = solve(net, m)
-            report = ev.report(B, C, m)
+            if refine:
+                B, C = solve(net, m)
+                report = ev.report(B, C, m)
+            else:
+                report = solve_report(net, m)[2]
             return report.energy_J, report.feasible
 
         energy, feasible = jax.lax.map(one, stacked)
@@ -75,6 +104,8 @@ def policy_rate(policy, net, config, n: int, chunk: int, repeats: int, refine: i
         "moves": moves,
         "heads": config.policy.heads,
         "refine_iterations": refine,
+        "choice_samples": config.train.n_samples if refine else choice_samples,
+        "fallback_fraction": None if refine else fallback,
         "chunk": chunk,
         "wall_s": wall,
         "moves_per_s": moves / wall,
@@ -92,6 +123,16 @@ def main(argv=None) -> int:
     parser.add_argument("--batches", default="10000,100000,1000000")
     parser.add_argument("--refine", default="0", help="refinement iterations per row, e.g. 0,30")
     parser.add_argument("--chunk", type=int, help="moves per chunk (default: the evaluator's)")
+    parser.add_argument(
+        "--choice-samples",
+        help="samples of the head choice per row, e.g. 201,101 (default: the training's)",
+    )
+    parser.add_argument(
+        "--fallback",
+        type=float,
+        default=0.0,
+        help="fraction of the moves that may get a second look at 1201 samples (0: none)",
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--x64", action="store_true")
     parser.add_argument("--out", default="benchmarks/results")
@@ -107,12 +148,20 @@ def main(argv=None) -> int:
     chunk = args.chunk or learn.evaluator_for(config, params.N_SAMPLES).chunk_size
     rows = []
     batches = [int(float(b)) for b in args.batches.split(",")]
-    for refine, n in itertools.product([int(r) for r in args.refine.split(",")], batches):
-        row = policy_rate(policy, net, config, n, chunk, args.repeats, refine)
+    choices = [int(c) for c in args.choice_samples.split(",")] if args.choice_samples else [None]
+    refines = [int(r) for r in args.refine.split(",")]
+    for refine, choice, n in itertools.product(refines, choices, batches):
+        if refine and choice not in (None, config.train.n_samples):
+            continue  # refinement rows choose at the training's samples
+        row = policy_rate(
+            policy, net, config, n, chunk, args.repeats, refine, choice, args.fallback
+        )
         print(
-            f"{row['moves']:>9} moves, {refine} refinement steps (chunk {row['chunk']}): "
+            f"{row['moves']:>9} moves, {refine} refinement steps, head chosen at "
+            f"{row['choice_samples']} samples (chunk {row['chunk']}): "
             f"{row['moves_per_s']:.3e} moves/s, "
-            f"{row['wall_s']:.3f} s, feasible {row['feasible_fraction']:.3f}",
+            f"{row['wall_s']:.3f} s, feasible {row['feasible_fraction']:.4f}, "
+            f"mean energy {row['mean_energy_J']:.5f} J",
             file=sys.stderr,
         )
         rows.append(row)

@@ -367,6 +367,49 @@ def test_heads_train_on_their_best_candidate_and_the_solver_picks_it():
         policy(net, moves)
 
 
+def test_policy_report_looks_again_on_the_fine_grid_where_the_coarse_choice_fails():
+    config = heads_config(4)
+    policy = learn.policy_of(config)
+    coarse, fine = learn.evaluator_for(config, 5), learn.evaluator_for(config, 101)
+    net = noisy_net(policy, 30, scale=1.0)
+    n = 64
+    moves = config.moves.sample(jax.random.PRNGKey(31), n, jnp.float32)
+    f, ok = per_head_objectives(policy, net, moves, fine)  # one head at a time, on the host
+    fine_pick = ranked_best(f, ok)
+    fine_ok = ok[np.arange(n), fine_pick]
+    B_k = np.asarray(policy.candidates(net, moves)[0])
+    runs = {
+        frac: jax.jit(learn.policy_report(policy, coarse, fine, fallback_fraction=frac))(net, moves)
+        for frac in (0.0, 2 / n, 1.0)
+    }
+    B0, _, r0 = runs[0.0]
+    B1, C1, r1 = runs[1.0]
+    first_ok = np.asarray(r0.feasible)
+    assert first_ok.sum() < fine_ok.sum()  # 5 samples pick heads that break a limit in between
+    # the report is the fine report of the trajectories returned
+    again = jax.jit(fine.report)(B1, C1, moves)
+    np.testing.assert_allclose(np.asarray(r1.energy_J), np.asarray(again.energy_J), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(r1.feasible), np.asarray(again.feasible))
+    # feasible wherever the fine choice is; a feasible coarse choice is kept, the others
+    # become the fine choice
+    np.testing.assert_array_equal(np.asarray(r1.feasible), fine_ok)
+    np.testing.assert_array_equal(np.asarray(B1)[first_ok], np.asarray(B0)[first_ok])
+    np.testing.assert_allclose(
+        np.asarray(B1)[~first_ok], B_k[np.arange(n), fine_pick][~first_ok], rtol=1e-6
+    )
+    # a capacity of 2: the first two moves whose coarse choice fails, no other
+    B2, _, r2 = runs[2 / n]
+    first = np.flatnonzero(~first_ok)[:2]
+    changed = np.flatnonzero(np.any(np.asarray(B2) != np.asarray(B0), axis=1))
+    assert set(changed.tolist()) <= set(first.tolist())
+    np.testing.assert_array_equal(np.asarray(r2.feasible)[first], fine_ok[first])
+    with pytest.raises(ValueError, match=r"fallback_fraction must be in \[0, 1\], got 2"):
+        learn.policy_report(policy, coarse, fine, fallback_fraction=2)
+    square = jax.tree.map(lambda x: x.reshape((8, 8) + x.shape[1:]), moves)
+    with pytest.raises(ValueError, match=r"moves of shape \(n,\), got t_final_s of shape \(8, 8\)"):
+        learn.policy_report(policy, coarse, fine)(net, square)
+
+
 def test_solver_refines_any_batch_shape_and_one_head_is_the_policy():
     config = tiny()
     policy = learn.policy_of(config)

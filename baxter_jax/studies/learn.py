@@ -76,7 +76,7 @@ import optax
 from jax import Array
 
 from baxter_jax import params
-from baxter_jax.energy import Evaluator, Move, Task, constrained_objective
+from baxter_jax.energy import EnergyReport, Evaluator, Move, Task, constrained_objective
 from baxter_jax.optim import BoxProblem, load_state, multistart, save_state
 from baxter_jax.optim import run as run_optimizer
 from baxter_jax.physics.dynamics import BACKENDS
@@ -113,6 +113,7 @@ __all__ = [
     "optimize_moves",
     "optimizer_of",
     "policy_of",
+    "policy_report",
     "projected_adam",
     "reference_optimum",
     "run_learn",
@@ -1050,20 +1051,30 @@ def projected_adam(
 INFEASIBLE_J = 1e6  # added to an infeasible candidate's objective when candidates are ranked
 
 
-def _ranked(
-    evaluator: Evaluator, u: Array, move: Move, box: str, weight: float
-) -> tuple[Array, Array]:
-    """((...) index of the best candidate of u (..., K, 14) under ``evaluator``, (..., K) their
-    constrained objectives, inf where not finite). The best is a strictly feasible candidate
+def _rank(report: EnergyReport, weight: float) -> tuple[Array, Array]:
+    """((...) index of the best of K candidates, (..., K) their constrained objectives, inf
+    where not finite) of a report of shape (..., K). The best is a strictly feasible candidate
     of the lowest energy where there is one, else the lowest constrained objective (a small
     violation can cost less penalty than it saves energy, so the objective alone may prefer
-    an infeasible candidate). One report of the candidates serves both."""
-    B, C = box_coefficients(u[..., :N], u[..., N:], jnp.asarray(move.t_final_s)[..., None], box)
-    report = evaluator.report(B, C, _head_lanes(move))
+    an infeasible candidate)."""
     values = constrained_objective(report, weight)
     values = jnp.where(jnp.isfinite(values), values, jnp.inf)
     ranked = jnp.where(report.feasible, values, values + INFEASIBLE_J)
     return jnp.argmin(ranked, axis=-1), values
+
+
+def _candidate_report(evaluator: Evaluator, u: Array, move: Move, box: str) -> EnergyReport:
+    """The report (..., K) of candidates u (..., K, 14) of moves (...)."""
+    B, C = box_coefficients(u[..., :N], u[..., N:], jnp.asarray(move.t_final_s)[..., None], box)
+    return evaluator.report(B, C, _head_lanes(move))
+
+
+def _ranked(
+    evaluator: Evaluator, u: Array, move: Move, box: str, weight: float
+) -> tuple[Array, Array]:
+    """:func:`_rank` of the candidates u (..., K, 14) under ``evaluator`` (one report serves
+    both the index and the objectives)."""
+    return _rank(_candidate_report(evaluator, u, move, box), weight)
 
 
 def _best_head(evaluator: Evaluator, u: Array, move: Move, box: str, weight: float) -> Array:
@@ -1116,6 +1127,64 @@ def solver(
                 pick = _best_head(final_evaluator, both, move, box, penalty_weight_J)
                 u = jnp.take_along_axis(both, pick[..., None, None], axis=-2)[..., 0, :]
         return box_coefficients(u[..., :N], u[..., N:], move.t_final_s, box)
+
+    return solve
+
+
+def policy_report(
+    policy: Policy,
+    choice_evaluator: Evaluator,
+    final_evaluator: Evaluator,
+    *,
+    penalty_weight_J: float = params.PENALTY_WEIGHT_J,
+    fallback_fraction: float = 1 / 64,
+) -> Callable[[Any, Move], tuple[Array, Array, EnergyReport]]:
+    """solve(net, moves) -> (B, C, report): the policy's trajectories of n moves (shape (n,))
+    and their report under ``final_evaluator`` (e.g. 1201 samples), with the heads chosen cheaply.
+
+    With K heads, each move's head is chosen (feasible first, then by the constrained objective)
+    under ``choice_evaluator``, a coarser grid (e.g. 101 samples: K reports of 101 samples cost
+    about K / 12 of one of 1201), and only that head gets the fine report. A head that is
+    feasible on the coarse grid can exceed a limit between its samples: where the fine report is
+    not strictly feasible, the move's K heads are ranked again under ``final_evaluator`` (the
+    choice :func:`solver` makes with it), for the first ``ceil(fallback_fraction * n)`` such
+    moves; moves beyond that keep the coarse choice, and their report says whether it is
+    feasible. ``fallback_fraction=0``: no second look. One head: the policy's output and its
+    report. Pure: jit it (the fallback's capacity is static)."""
+    if not 0.0 <= fallback_fraction <= 1.0:
+        raise ValueError(f"fallback_fraction must be in [0, 1], got {fallback_fraction!r}")
+    box, heads = policy.config.box, policy.config.heads
+
+    def solve(net: Any, moves: Move) -> tuple[Array, Array, EnergyReport]:
+        if jnp.ndim(moves.t_final_s) != 1:
+            raise ValueError(
+                f"policy_report takes moves of shape (n,), got t_final_s of shape "
+                f"{jnp.shape(moves.t_final_s)} (vmap or reshape for other batch shapes)"
+            )
+        u = policy.to_units(policy.raw_candidates(net, moves))  # (n, K, 14)
+        n = u.shape[0]
+        best = jnp.zeros(n, jnp.int32)
+        if heads > 1:
+            best = _ranked(choice_evaluator, u, moves, box, penalty_weight_J)[0]
+        chosen = jnp.take_along_axis(u, best[:, None, None], axis=1)[:, 0]
+        B, C = box_coefficients(chosen[:, :N], chosen[:, N:], moves.t_final_s, box)
+        report = final_evaluator.report(B, C, moves)
+        capacity = min(n, math.ceil(fallback_fraction * n))
+        if heads == 1 or capacity == 0:
+            return B, C, report
+        (rows,) = jnp.nonzero(~report.feasible, size=capacity, fill_value=n)
+        taken = jnp.minimum(rows, n - 1)  # rows == n: no move (dropped when written back)
+        lanes = jax.tree.map(lambda x: x[taken], moves)
+        again = _candidate_report(final_evaluator, u[taken], lanes, box)  # (capacity, K)
+        pick = _rank(again, penalty_weight_J)[0]
+        at = jnp.arange(capacity)
+        B_k, C_k = box_coefficients(u[taken, :, :N], u[taken, :, N:], lanes.t_final_s[:, None], box)
+
+        def write(full: Array, part: Array) -> Array:
+            return full.at[rows].set(part[at, pick], mode="drop")
+
+        report = EnergyReport(*(write(f, p) for f, p in zip(report, again)))
+        return write(B, B_k), write(C, C_k), report
 
     return solve
 
