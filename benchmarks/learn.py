@@ -104,7 +104,7 @@ def policy_rate(
         "moves": moves,
         "heads": config.policy.heads,
         "refine_iterations": refine,
-        "choice_samples": config.train.n_samples if refine else choice_samples,
+        "choice_samples": choice_samples,
         "fallback_fraction": None if refine else fallback,
         "chunk": chunk,
         "wall_s": wall,

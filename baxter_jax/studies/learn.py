@@ -1063,18 +1063,13 @@ def _rank(report: EnergyReport, weight: float) -> tuple[Array, Array]:
     return jnp.argmin(ranked, axis=-1), values
 
 
-def _candidate_report(evaluator: Evaluator, u: Array, move: Move, box: str) -> EnergyReport:
-    """The report (..., K) of candidates u (..., K, 14) of moves (...)."""
-    B, C = box_coefficients(u[..., :N], u[..., N:], jnp.asarray(move.t_final_s)[..., None], box)
-    return evaluator.report(B, C, _head_lanes(move))
-
-
 def _ranked(
     evaluator: Evaluator, u: Array, move: Move, box: str, weight: float
 ) -> tuple[Array, Array]:
     """:func:`_rank` of the candidates u (..., K, 14) under ``evaluator`` (one report serves
     both the index and the objectives)."""
-    return _rank(_candidate_report(evaluator, u, move, box), weight)
+    B, C = box_coefficients(u[..., :N], u[..., N:], jnp.asarray(move.t_final_s)[..., None], box)
+    return _rank(evaluator.report(B, C, _head_lanes(move)), weight)
 
 
 def _best_head(evaluator: Evaluator, u: Array, move: Move, box: str, weight: float) -> Array:
@@ -1153,7 +1148,7 @@ def policy_report(
     report. Pure: jit it (the fallback's capacity is static)."""
     if not 0.0 <= fallback_fraction <= 1.0:
         raise ValueError(f"fallback_fraction must be in [0, 1], got {fallback_fraction!r}")
-    box, heads = policy.config.box, policy.config.heads
+    choose = solver(policy, choice_evaluator, penalty_weight_J=penalty_weight_J)
 
     def solve(net: Any, moves: Move) -> tuple[Array, Array, EnergyReport]:
         if jnp.ndim(moves.t_final_s) != 1:
@@ -1161,24 +1156,19 @@ def policy_report(
                 f"policy_report takes moves of shape (n,), got t_final_s of shape "
                 f"{jnp.shape(moves.t_final_s)} (vmap or reshape for other batch shapes)"
             )
-        u = policy.to_units(policy.raw_candidates(net, moves))  # (n, K, 14)
-        n = u.shape[0]
-        best = jnp.zeros(n, jnp.int32)
-        if heads > 1:
-            best = _ranked(choice_evaluator, u, moves, box, penalty_weight_J)[0]
-        chosen = jnp.take_along_axis(u, best[:, None, None], axis=1)[:, 0]
-        B, C = box_coefficients(chosen[:, :N], chosen[:, N:], moves.t_final_s, box)
+        B, C = choose(net, moves)
         report = final_evaluator.report(B, C, moves)
+        n = B.shape[0]
         capacity = min(n, math.ceil(fallback_fraction * n))
-        if heads == 1 or capacity == 0:
+        if policy.config.heads == 1 or capacity == 0:
             return B, C, report
         (rows,) = jnp.nonzero(~report.feasible, size=capacity, fill_value=n)
         taken = jnp.minimum(rows, n - 1)  # rows == n: no move (dropped when written back)
         lanes = jax.tree.map(lambda x: x[taken], moves)
-        again = _candidate_report(final_evaluator, u[taken], lanes, box)  # (capacity, K)
+        B_k, C_k = policy.candidates(net, lanes)  # (capacity, K, 7)
+        again = final_evaluator.report(B_k, C_k, _head_lanes(lanes))
         pick = _rank(again, penalty_weight_J)[0]
         at = jnp.arange(capacity)
-        B_k, C_k = box_coefficients(u[taken, :, :N], u[taken, :, N:], lanes.t_final_s[:, None], box)
 
         def write(full: Array, part: Array) -> Array:
             return full.at[rows].set(part[at, pick], mode="drop")
