@@ -7,7 +7,9 @@
 compilation cache in ``--cache``, default a new empty folder, so the first run pays every
 compilation; pass the same ``--cache`` again for a warm run) and records per stage its wall time,
 XLA compilations and compile time, persistent-cache hits and tracing time
-(:mod:`baxter_jax.util.compilation`), plus the process's total from its start.
+(:mod:`baxter_jax.util.compilation`, as ``results.json`` has them: independent stages run side
+by side in processes of their own, ``BAXTER_JAX_WORKERS`` at a time), the run's wall time and
+the process's from its start.
 
 ``ga`` times the GA with the study's settings (population 200, 140 generations, 28 200
 evaluations) on one preset: as a process (``baxter-jax optimize``, compilation included) and in
@@ -49,31 +51,21 @@ def reproduce(args: argparse.Namespace) -> None:
     import jax
 
     from baxter_jax.cli import main
-    from baxter_jax.pipeline import runner
-    from baxter_jax.util.compilation import count_compilations
+    from baxter_jax.util.parallel import default_workers
 
-    stages: dict[str, dict] = {}
-
-    def counted(name, fn):
-        def stage(run):
-            t0 = time.perf_counter()
-            with count_compilations() as seen:
-                fn(run)
-            stages[name] = {"wall_s": round(time.perf_counter() - t0, 3), **seen.as_dict()}
-
-        return stage
-
-    for name, fn in list(runner.STAGE_FUNCTIONS.items()):
-        runner.STAGE_FUNCTIONS[name] = counted(name, fn)
     out = Path(tempfile.mkdtemp(prefix="baxter-jax-latency-")) / "run"
     command = ["reproduce", "--out", str(out), *(["--quick"] if args.quick else [])]
     t0 = time.perf_counter()
-    with count_compilations() as total:
-        code = main(command)
+    code = main(command)
     wall = time.perf_counter() - t0
     if code != 0:
         raise SystemExit(f"reproduce exited {code}")
     results = json.loads((out / "results.json").read_text())
+    # each stage's wall time and compilations, counted where it ran (its own process when the
+    # stages run side by side), as results.json records them
+    keys = ("wall_s", "compilations", "compile_s", "cache_hits", "cache_hit_s", "trace_s")
+    stages = {name: {k: st[k] for k in keys} for name, st in results["stages"].items()}
+    total = {k: sum(st[k] for st in stages.values()) for k in keys[1:]}
     for stage, s in stages.items():
         print(
             f"{stage:>12}: {s['wall_s']:7.1f} s  {s['compilations']:4d} compilations "
@@ -89,9 +81,10 @@ def reproduce(args: argparse.Namespace) -> None:
             "cache_was_empty": cache_was_empty,
             "backend": jax.default_backend(),
             "stages": stages,
+            "stage_workers": default_workers(),
             "run_wall_s": round(wall, 3),
             "process_wall_s": round(time.perf_counter() - T_PROCESS, 3),
-            "total": total.as_dict(),
+            "total": {k: round(v, 4) for k, v in total.items()},
             "energies_J": {
                 k: v["energy_J"] for k, v in sorted(results.get("optimize_runs", {}).items())
             },

@@ -384,6 +384,7 @@ def _results_numbers(results: dict) -> dict:
 
 
 def test_kill_at_every_write_point_of_an_experiment_folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "1")  # every write in this process, where it is faulty
     experiment = _tiny_experiment()
     full = runner.run_experiment(experiment, tmp_path / "full", progress=False)
     real = uio.write_bytes_atomic
@@ -411,6 +412,35 @@ def test_kill_at_every_write_point_of_an_experiment_folder(tmp_path, monkeypatch
         assert not list(folder.rglob(f"*{uio.TMP_SUFFIX}")), k
 
 
+def test_a_stage_failing_in_its_own_process_is_named_and_the_run_resumes(tmp_path, monkeypatch):
+    """Stages side by side (pipeline/schedule.py): the figures stage's process fails (matplotlib
+    refuses the backend it is given), the export stage beside it finishes and is saved, the
+    error names the stage; the resumed run's numbers are those of one stage after another."""
+    experiment = _tiny_experiment()
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "1")
+    one_at_a_time = runner.run_experiment(experiment, tmp_path / "sequential", progress=False)
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "2")
+    monkeypatch.setenv("MPLBACKEND", "no-such-backend")  # read by the spawned process only
+    folder = tmp_path / "run"
+    with pytest.raises(ValueError, match="no-such-backend") as err:
+        runner.run_experiment(experiment, folder, progress=False)
+    assert "in the figures stage's process" in "".join(getattr(err.value, "__notes__", []))
+    partial = json.loads((folder / "results.json").read_text())
+    assert sorted(partial["stages"]) == ["export", "references"]
+    assert partial["trajectories"] == one_at_a_time["trajectories"]
+    monkeypatch.delenv("MPLBACKEND")
+    resumed = runner.run_experiment(experiment, folder, resume=True, progress=False)
+    assert _results_numbers(resumed) == _results_numbers(one_at_a_time)
+    assert list(resumed["stages"]) == list(one_at_a_time["stages"])  # in the stages' order
+    assert len(resumed["part_wall_s"]) == 2 and resumed["total_wall_s"] == sum(
+        resumed["part_wall_s"]
+    )
+    for name in one_at_a_time["trajectories"]:
+        for suffix in (".csv", ".json"):
+            a = (tmp_path / "sequential" / "trajectories" / f"{name}{suffix}").read_bytes()
+            assert (folder / "trajectories" / f"{name}{suffix}").read_bytes() == a, name
+
+
 @pytest.mark.parametrize(
     ("content", "message"),
     [
@@ -428,6 +458,7 @@ def test_corrupt_results_json_is_named(tmp_path, content, message):
 
 
 def test_resume_accepts_changes_to_stages_not_started_and_notes_once(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "1")  # the patched stages run in this process
     experiment = _tiny_experiment()
     references = runner.STAGE_FUNCTIONS["references"]
 

@@ -232,12 +232,16 @@ def test_interrupted_run_resumes_to_the_same_numbers(tiny_run, tiny, tmp_path, m
     def interrupt(run):
         raise KeyboardInterrupt
 
+    # one stage after another in this process (where the patched stage is): the numbers of the
+    # tiny run's stages side by side in processes of their own are those of one at a time
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "1")
     monkeypatch.setitem(reproduce.STAGE_FUNCTIONS, "sensitivity", interrupt)
     with pytest.raises(KeyboardInterrupt):
         reproduce.run_experiment(tiny, out, progress=False)
     partial = json.loads((out / "results.json").read_text())
     assert set(partial["stages"]) == {"references", "optimize"}
     monkeypatch.undo()
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "1")
     with pytest.raises(ValueError, match="already holds a run"):
         reproduce.run_experiment(tiny, out, progress=False)
     # a change to a stage already run is refused (one not yet started may change: test_faults)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -175,6 +176,11 @@ def evaluator_from_args(
 def setup_jax(args: argparse.Namespace) -> None:
     """Platform and precision must be set before JAX touches a device."""
     import jax
+
+    if getattr(args, "share_device", False):
+        # the run's stages share the device from processes of their own (pipeline/schedule.py):
+        # none may take 75 % of a GPU's memory at its start, as JAX does by default
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)

@@ -49,7 +49,7 @@ def add_parser(subparsers: Any) -> None:
     )
     add_device_options(rep)
     _common_options(rep)
-    rep.set_defaults(handler=_run_command, config=None)
+    rep.set_defaults(handler=_run_command, config=None, share_device=True)
     run = subparsers.add_parser(
         "run",
         help="run an experiment config (TOML, e.g. experiments/strict.toml)",
@@ -58,7 +58,7 @@ def add_parser(subparsers: Any) -> None:
     run.add_argument("config", metavar="FILE", help="experiment TOML file")
     add_device_options(run)
     _common_options(run)
-    run.set_defaults(handler=_run_command)
+    run.set_defaults(handler=_run_command, share_device=True)
 
 
 def _run_command(args: argparse.Namespace) -> int:

@@ -65,9 +65,9 @@ def _header(results: dict[str, Any]) -> list[str]:
             f"optimizations and sensitivities in {cfg['numerics']['dtype']} with the "
             f"'{cfg['numerics']['backend']}' backend, every reported energy re-evaluated in float64"
         ),
-        f"- Wall time: {results.get('total_wall_s', 0.0):.1f} s in all ("
-        + ", ".join(f"{k} {s['wall_s']:.1f} s" for k, s in stages.items())
-        + ")",
+        f"- Wall time: {results.get('total_wall_s', 0.0):.1f} s in all, up to the report; per "
+        "stage (independent stages run side by side): "
+        + ", ".join(f"{k} {s['wall_s']:.1f} s" for k, s in stages.items()),
         "",
     ]
     if len(results.get("parts", [])) > 1:

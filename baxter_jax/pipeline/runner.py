@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from baxter_jax import params
+from baxter_jax.pipeline import schedule
 from baxter_jax.pipeline.experiment import Experiment, to_toml
 from baxter_jax.studies.common import (
     check_memory,
@@ -50,7 +51,7 @@ from baxter_jax.studies.common import (
     evaluator_for,
     feasible,
 )
-from baxter_jax.util.compilation import count_compilations
+from baxter_jax.util.compilation import Compilations, count_compilations
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import (
     claim_results_dir,
@@ -59,7 +60,7 @@ from baxter_jax.util.io import (
     write_json_atomic,
     write_text_atomic,
 )
-from baxter_jax.util.parallel import run_grouped
+from baxter_jax.util.parallel import default_workers, run_grouped
 from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["STAGES", "run_experiment"]
@@ -109,15 +110,29 @@ class _Run:
             print(text, file=sys.stderr, flush=True)
 
     def bar(self, label: str, total: int) -> ProgressBar | None:
-        return (
-            ProgressBar(label, total, unit=" runs" if total > 1 else "") if self.progress else None
-        )
+        if not self.progress:
+            return None
+        return ProgressBar(label, total, unit=" runs" if total > 1 else "", stream=self.stream)
+
+    stream = None  # progress bars' stream (None: stderr)
 
     def save(self) -> None:
         write_json_atomic(self.out / "results.json", self.results)
 
     def record(self, B, C, name: str, evaluator=None) -> dict[str, Any]:
         return evaluate_record(evaluator or self.evaluator64, B, C, name)
+
+
+class StageRun(_Run):
+    """A stage's run in a process of its own (:mod:`baxter_jax.pipeline.schedule`): ``save``
+    sends the stage's results to the calling process, the only writer of results.json."""
+
+    def __init__(self, experiment, out, results, progress, *, save, stream) -> None:
+        super().__init__(experiment, out, results, progress)
+        self._send, self.stream = save, stream
+
+    def save(self) -> None:
+        self._send()
 
 
 # ---- stages --------------------------------------------------------------------------------------
@@ -216,6 +231,10 @@ def _optimize(run: _Run) -> None:
     done.update(ordered)
     if bar is not None:
         bar.close()
+    # the references stage may run beside this one: the same float64 record of the nominal
+    nominal = run.results.get("references", {}).get("nominal") or run.record(
+        *REFERENCES["nominal"], "nominal"
+    )
     summary: dict[str, Any] = {}
     for preset in cfg.presets:
         per_method = {}
@@ -234,8 +253,7 @@ def _optimize(run: _Run) -> None:
                     np.mean([r["gradient_evaluations"] for r in runs])
                 ),
                 "wall_s_mean": float(np.mean([r["wall_s"] for r in runs])),
-                "saving_vs_nominal_percent": 100.0
-                * (1 - best["energy_J"] / run.results["references"]["nominal"]["energy_J"]),
+                "saving_vs_nominal_percent": 100.0 * (1 - best["energy_J"] / nominal["energy_J"]),
             }
         energies = [v["energy_J"] for v in per_method.values()]
         overall = min(per_method, key=lambda m: per_method[m]["energy_J"])
@@ -681,30 +699,71 @@ def _run_stages(
             run.log(
                 f"[{i + 1}/{len(todo)}] {stage}: done earlier ({state['wall_s']:.1f} s), skipped"
             )
-            continue
-        run.log(f"[{i + 1}/{len(todo)}] {stage}")
-        t0 = time.perf_counter()
-        with warnings.catch_warnings(record=True) as caught, count_compilations() as compiled:
-            warnings.simplefilter("always")
-            STAGE_FUNCTIONS[stage](run)
-        notes = _stage_notes(caught)
+    todo = [s for s in todo if results["stages"].get(s, {}).get("status") != "done"]
+    # the wall time of each part (a resume is another): stages side by side do not add up
+    earlier = [sum(s.get("wall_s", 0.0) for s in results["stages"].values())]
+    walls = results.setdefault("part_wall_s", earlier if results["stages"] else [])
+    walls.append(0.0)
+
+    def finished(stage: str, wall_s: float, counts: dict[str, Any], notes: list[str]) -> None:
         for note in notes:
             run.log(f"  note: {note}")
-        wall_s = time.perf_counter() - t0
-        run.log(f"  {stage}: {wall_s:.1f} s, {compiled.summary()}")
+        state = results["stages"].get(stage, {})
+        run.log(f"  {stage}: {wall_s:.1f} s, {Compilations.from_dict(counts).summary()}")
         results["stages"][stage] = {
             "status": "done",
             "wall_s": state.get("wall_s", 0.0) + wall_s,
-            **_add_counts(state, compiled.as_dict()),
+            **_add_counts(state, counts),
             **({"notes": notes} if notes else {}),
         }
-        results["total_wall_s"] = sum(s["wall_s"] for s in results["stages"].values())
+        results["stages"] = {k: results["stages"][k] for k in STAGES if k in results["stages"]}
+        walls[-1] = time.perf_counter() - start
+        results["total_wall_s"] = sum(walls)
         run.save()
+
+    def inline(stage: str) -> None:
+        run.log(f"[{STAGES.index(stage) + 1}/{len(STAGES)}] {stage}")
+        finished(stage, *run_stage(run, stage))
+
+    workers = default_workers()
+    if workers <= 1 or len(todo) <= 1:
+        for stage in todo:
+            inline(stage)
+    else:  # everything below runs in this thread: the stage processes only send messages
+
+        def merged(stage: str, data: dict[str, Any]) -> None:
+            results.update(data)
+            run.save()
+
+        def done(stage, data, wall_s, counts, notes) -> None:
+            results.update(data)
+            finished(stage, wall_s, counts, notes)
+
+        schedule.run_side_by_side(
+            todo,
+            workers=workers,
+            run_inline=inline,
+            start_args=lambda stage: (experiment, str(out), results, progress),
+            on_save=merged,
+            on_done=done,
+            on_start=lambda stage: run.log(
+                f"[{STAGES.index(stage) + 1}/{len(STAGES)}] {stage} (in a process of its own)"
+            ),
+        )
     run.log(
         f"finished in {time.perf_counter() - start:.1f} s "
         f"(all parts: {results['total_wall_s']:.1f} s); report: {out / 'report.md'}"
     )
     return results
+
+
+def run_stage(run: _Run, stage: str) -> tuple[float, dict[str, Any], list[str]]:
+    """Run one stage: its wall time, its compilations (:meth:`Compilations.as_dict`) and notes."""
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught, count_compilations() as compiled:
+        warnings.simplefilter("always")
+        STAGE_FUNCTIONS[stage](run)
+    return time.perf_counter() - t0, compiled.as_dict(), _stage_notes(caught)
 
 
 def _add_counts(state: dict[str, Any], counts: dict[str, Any]) -> dict[str, Any]:

@@ -52,6 +52,17 @@ class Compilations:
             "trace_s": round(self.trace_seconds, 4),
         }
 
+    @classmethod
+    def from_dict(cls, counts: dict[str, Any]) -> Compilations:
+        """The inverse of :meth:`as_dict` (counts sent from another process)."""
+        return cls(
+            count=int(counts["compilations"]),
+            seconds=float(counts["compile_s"]),
+            cache_hits=int(counts["cache_hits"]),
+            cache_hit_seconds=float(counts["cache_hit_s"]),
+            trace_seconds=float(counts["trace_s"]),
+        )
+
     def summary(self) -> str:
         """One line for a stage summary, e.g. ``12 compilations (8.1 s), 3 cache hits``."""
         text = f"{self.count} compilation{'s' * (self.count != 1)} ({self.seconds:.1f} s)"
