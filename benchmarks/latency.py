@@ -1,6 +1,6 @@
 """Latency of the study: per-stage wall time and XLA compilations, and the GA's dispatch cost.
 
-    python benchmarks/latency.py reproduce [--quick] [--cache DIR] [--out FILE.json]
+    python benchmarks/latency.py reproduce [--quick] [--cache DIR] [--after STAGE:OTHER] [--out FILE.json]
     python benchmarks/latency.py ga [--preset strict] [--block-steps 1,50] [--out FILE.json]
 
 ``reproduce`` runs ``baxter-jax reproduce`` in this process (a fresh folder; the persistent
@@ -51,7 +51,16 @@ def reproduce(args: argparse.Namespace) -> None:
     import jax
 
     from baxter_jax.cli import main
+    from baxter_jax.pipeline import schedule
     from baxter_jax.util.parallel import default_workers
+
+    for pair in args.after:  # the graph lives in this process, which schedules the stages
+        stage, _, other = pair.partition(":")
+        if stage not in schedule.DEPENDS or other not in schedule.DEPENDS:
+            raise SystemExit(
+                f"--after {pair}: expected STAGE:OTHER, two of {list(schedule.DEPENDS)}"
+            )
+        schedule.DEPENDS[stage] = (*schedule.DEPENDS[stage], other)
 
     out = Path(tempfile.mkdtemp(prefix="baxter-jax-latency-")) / "run"
     command = ["reproduce", "--out", str(out), *(["--quick"] if args.quick else [])]
@@ -82,6 +91,7 @@ def reproduce(args: argparse.Namespace) -> None:
             "backend": jax.default_backend(),
             "stages": stages,
             "stage_workers": default_workers(),
+            "stage_graph": schedule.DEPENDS,
             "run_wall_s": round(wall, 3),
             "process_wall_s": round(time.perf_counter() - T_PROCESS, 3),
             "total": {k: round(v, 4) for k, v in total.items()},
@@ -165,6 +175,13 @@ def main() -> None:
     rep.add_argument("--quick", action="store_true")
     rep.add_argument("--cache", help="persistent compilation cache (default: a new empty one)")
     rep.add_argument("--out")
+    rep.add_argument(
+        "--after",
+        action="append",
+        default=[],
+        metavar="STAGE:OTHER",
+        help="start STAGE only after OTHER (a variant of the stage graph; repeatable)",
+    )
     g = sub.add_parser("ga")
     g.add_argument("--preset", default="strict")
     g.add_argument("--block-steps", default="1,50")

@@ -20,8 +20,9 @@ results folder and can be interrupted and resumed (``--resume DIR``) without los
 8. ``figures``: PNG plots of trajectories, torques, power, convergence and energies (``plots/``);
 9. ``report``: ``report.md``, study vs ours, every number read from ``results.json``.
 
+Independent stages run side by side, each in a process of its own (:mod:`baxter_jax.pipeline.schedule`).
 ``results.json`` holds the effective config, the provenance (versions, device, command), the
-wall time of every stage, its XLA compilations and their time (``compilations``, ``compile_s``,
+wall time of every stage and of the run (``total_wall_s``; ``part_wall_s`` per part), its XLA compilations and their time (``compilations``, ``compile_s``,
 persistent-cache ``cache_hits``, :mod:`baxter_jax.util.compilation`) and every number; it is
 rewritten after each finished unit of work, and a resumed run skips what it records as done. ``config.toml`` is the effective config
 (``baxter-jax run DIR/config.toml`` repeats the run).
@@ -608,6 +609,11 @@ def run_experiment(
     Needs 64-bit JAX (``jax_enable_x64``): the references, the re-evaluation of every optimum and
     the step-size study are float64; the optimizations and sensitivities run in
     ``experiment.numerics.dtype``.
+
+    Independent stages run side by side in spawned processes (:mod:`baxter_jax.pipeline.schedule`;
+    ``BAXTER_JAX_WORKERS=1``: one after another in this process), so a script that calls this
+    must guard its entry point (``if __name__ == "__main__":``), as any script that starts
+    processes with ``multiprocessing``'s spawn does.
     """
     import jax
 
