@@ -116,8 +116,13 @@ class _Run:
         return ProgressBar(label, total, unit=" runs" if total > 1 else "", stream=self.stream)
 
     stream = None  # progress bars' stream (None: stderr)
+    clock: tuple[float, list[float]] | None = None  # this part's start, every part's wall time
 
     def save(self) -> None:
+        if self.clock is not None:
+            started, walls = self.clock
+            walls[-1] = time.perf_counter() - started
+            self.results["total_wall_s"] = sum(walls)
         write_json_atomic(self.out / "results.json", self.results)
 
     def record(self, B, C, name: str, evaluator=None) -> dict[str, Any]:
@@ -695,9 +700,14 @@ def _run_stages(
     results["parts"].append(run_info())
     results["provenance"] = results["parts"][0]
     run = _Run(experiment, out, results, progress)
+    start = time.perf_counter()
+    # the wall time of each part (a resume is another): stages side by side do not add up
+    earlier = [sum(s.get("wall_s", 0.0) for s in results["stages"].values())]
+    walls = results.setdefault("part_wall_s", earlier if results["stages"] else [])
+    walls.append(0.0)
+    run.clock = (start, walls)
     run.save()  # first: a folder holding results.json is resumable, whatever a kill left out
     write_text_atomic(out / "config.toml", to_toml(experiment))
-    start = time.perf_counter()
     todo = [s for s in STAGES if not _skipped(experiment, s)]
     for i, stage in enumerate(todo):
         state = results["stages"].get(stage, {})
@@ -706,10 +716,6 @@ def _run_stages(
                 f"[{i + 1}/{len(todo)}] {stage}: done earlier ({state['wall_s']:.1f} s), skipped"
             )
     todo = [s for s in todo if results["stages"].get(s, {}).get("status") != "done"]
-    # the wall time of each part (a resume is another): stages side by side do not add up
-    earlier = [sum(s.get("wall_s", 0.0) for s in results["stages"].values())]
-    walls = results.setdefault("part_wall_s", earlier if results["stages"] else [])
-    walls.append(0.0)
 
     def finished(stage: str, wall_s: float, counts: dict[str, Any], notes: list[str]) -> None:
         for note in notes:
@@ -723,8 +729,6 @@ def _run_stages(
             **({"notes": notes} if notes else {}),
         }
         results["stages"] = {k: results["stages"][k] for k in STAGES if k in results["stages"]}
-        walls[-1] = time.perf_counter() - start
-        results["total_wall_s"] = sum(walls)
         run.save()
 
     def inline(stage: str) -> None:

@@ -27,6 +27,7 @@ import os
 import pickle
 import queue as queue_module
 import sys
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -112,6 +113,20 @@ class _LineStream:
         return False
 
 
+def _exit_with_parent() -> None:
+    """End this process when the one that started it ends: a killed run leaves no stage writing
+    into its folder, where a resumed run (which takes the folder's lock anew) would meet it."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the parent has exited
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="baxter-jax-parent-watch").start()
+
+
 def _stage_process(
     stage: str,
     experiment: Any,
@@ -122,6 +137,7 @@ def _stage_process(
     messages: Any,
 ) -> None:
     """A stage in a process of its own; everything it reports goes to ``messages``."""
+    _exit_with_parent()
     import jax
 
     for name, value in settings.items():
