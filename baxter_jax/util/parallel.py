@@ -16,9 +16,15 @@ from __future__ import annotations
 import os
 import threading
 from collections.abc import Callable, Hashable, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
-__all__ = ["MAX_WORKERS", "default_workers", "run_grouped"]
+__all__ = [
+    "MAX_WORKERS",
+    "default_workers",
+    "exit_with_parent",
+    "run_grouped",
+    "run_grouped_in_processes",
+]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -98,3 +104,129 @@ def run_grouped(
     if errors:
         raise errors[0]
     return results  # type: ignore[return-value]
+
+
+def exit_with_parent() -> None:
+    """End this process when the process that started it ends (a daemon thread waits on the
+    parent's sentinel): a killed run leaves no worker writing into its results folder."""
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the parent has exited
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="baxter-jax-parent-watch").start()
+
+
+def _group_process(fn, indices, items, initializer, initargs, messages) -> None:
+    """One group in a spawned process: its items in order, each result sent as it is done."""
+    import pickle
+    import traceback
+
+    exit_with_parent()
+    try:
+        if initializer is not None:
+            initializer(*initargs)
+        for i, item in zip(indices, items, strict=True):
+            messages.put(("result", i, pickle.dumps(fn(item))))
+    except BaseException as error:  # noqa: BLE001 - sent to the caller, which raises it
+        text = traceback.format_exc()
+        try:
+            pickle.dumps(error)
+        except Exception:  # noqa: BLE001 - an exception that does not pickle goes as text
+            error = RuntimeError(f"{type(error).__name__}: {error}")
+        messages.put(("error", indices[0], (error, text)))
+    messages.put(("exit", indices[0], None))
+
+
+def run_grouped_in_processes(
+    items: Sequence[T],
+    group_of: Callable[[T], Hashable],
+    fn: Callable[[T], R],
+    on_result: Callable[[T, R], None],
+    *,
+    workers: int | None = None,
+    initializer: Callable[..., None] | None = None,
+    initargs: tuple = (),
+) -> None:
+    """:func:`run_grouped` with each group in a spawned process of its own (up to ``workers``).
+
+    For work whose host side (tracing Python functions under the GIL) is what takes the time:
+    processes trace side by side. ``fn`` and ``initializer`` (run first in each process) must be
+    importable module-level functions, items and results picklable. ``on_result(item, result)``
+    is called here, in the calling thread, as each result arrives. After an item raises, no
+    further group starts; the running ones finish, then the first error is raised with its
+    traceback as a note. An interrupt stops the processes at once.
+    """
+    import multiprocessing
+    import pickle
+    import queue as queue_module
+
+    workers = default_workers() if workers is None else workers
+    groups: dict[Hashable, list[int]] = {}
+    for i, item in enumerate(items):
+        groups.setdefault(group_of(item), []).append(i)
+    todo = list(groups.values())
+    context = multiprocessing.get_context("spawn")
+    messages = context.Queue()
+    running: dict[int, Any] = {}  # first index of a group -> its process
+    failures: list[tuple[BaseException, str]] = []
+    try:
+        while todo or running:
+            while todo and not failures and len(running) < max(1, workers):
+                indices = todo.pop(0)
+                process = context.Process(
+                    target=_group_process,
+                    args=(
+                        fn,
+                        indices,
+                        [items[i] for i in indices],
+                        initializer,
+                        initargs,
+                        messages,
+                    ),
+                    name="baxter-jax-group",
+                )
+                process.start()
+                running[indices[0]] = process
+            if not running:
+                break
+            try:
+                kind, i, payload = messages.get(timeout=0.5)
+            except queue_module.Empty:
+                for first, process in list(running.items()):
+                    if process.exitcode not in (None, 0):  # killed, or out of memory
+                        process.join()
+                        del running[first]
+                        failures.append(
+                            (
+                                RuntimeError(
+                                    f"a worker process exited with code {process.exitcode}"
+                                ),
+                                "",
+                            )
+                        )
+                continue
+            if kind == "result":
+                on_result(items[i], pickle.loads(payload))
+            elif kind == "error":
+                failures.append(payload)
+            else:
+                running.pop(i).join()
+    except BaseException:
+        for process in running.values():
+            process.terminate()
+        for process in running.values():
+            process.join()
+        raise
+    finally:
+        messages.close()
+    if failures:
+        error, text = failures[0]
+        if text:
+            error.add_note(f"in a worker process:\n{text.rstrip()}")
+        raise error
