@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 
@@ -86,75 +85,3 @@ def test_runs_side_by_side_equal_the_same_runs_one_at_a_time():
         np.testing.assert_array_equal(a["B"], b["B"])
         np.testing.assert_array_equal(a["C"], b["C"])
         assert a["evaluations"] == b["evaluations"]
-
-
-def test_the_optimize_stage_in_processes_equals_it_in_threads(tmp_path, monkeypatch):
-    """The optimize stage's runs side by side in spawned processes (as on a GPU) give the records
-    of the same runs in threads (as on the CPU), bitwise, and every run's folder."""
-    from baxter_jax.pipeline import experiment as ex
-    from baxter_jax.pipeline import runner
-
-    experiment = ex.from_dict(
-        {
-            "name": "groups",
-            "task": {"n_samples": 61},
-            "optimize": {
-                "presets": ["strict"],
-                "methods": ["ga", "cmaes"],
-                "seeds": [0, 1],
-                "ga": {"population_size": 12, "n_subpopulations": 2, "max_generations": 3},
-                "cmaes": {"population_size": 8, "max_generations": 3},
-            },
-        }
-    )
-    monkeypatch.setenv("BAXTER_JAX_WORKERS", "2")
-    results = {}
-    for kind, processes in (("threads", False), ("processes", True)):
-        monkeypatch.setattr(runner, "runs_in_processes", lambda p=processes: p)
-        out = tmp_path / kind
-        out.mkdir()
-        run = runner._Run(experiment, out, {}, False)
-        runner._optimize(run)
-        results[kind] = run.results
-    threads, processes = results["threads"], results["processes"]
-    assert list(processes["optimize_runs"]) == list(threads["optimize_runs"])  # the config's order
-    for key, record in threads["optimize_runs"].items():
-        other = dict(processes["optimize_runs"][key])
-        assert other.pop("wall_s") > 0
-        assert other == {k: v for k, v in record.items() if k != "wall_s"}, key
-        best = [
-            json.loads((tmp_path / kind / record["folder"] / "best.json").read_text())
-            for kind in ("threads", "processes")
-        ]
-        for b in best:
-            del b["out_dir"], b["wall_s"]
-        assert best[0] == best[1], key
-    assert (
-        processes["optimize"]["strict"]["best_energy_J"]
-        == threads["optimize"]["strict"]["best_energy_J"]
-    )
-
-
-def _square_unless_three(x: int) -> tuple[int, int]:  # a worker process imports it from here
-    import os
-
-    if x == 3:
-        raise ValueError("three is not allowed")
-    return x * x, os.getpid()
-
-
-def test_groups_in_processes_keep_their_order_and_errors_are_raised():
-    seen = []
-    parallel.run_grouped_in_processes(
-        [0, 1, 2, 4, 5], lambda x: x % 2, _square_unless_three, lambda x, r: seen.append((x, r))
-    )
-    assert sorted(x for x, _ in seen) == [0, 1, 2, 4, 5]
-    assert all(r[0] == x * x for x, r in seen)
-    pids = {x % 2: {r[1] for y, r in seen if y % 2 == x % 2} for x, _ in seen}
-    assert all(len(p) == 1 for p in pids.values()) and pids[0] != pids[1]  # a process per group
-    assert [x for x, _ in seen if x % 2 == 0] == [0, 2, 4]  # a group's items in order
-    with pytest.raises(ValueError, match="three is not allowed") as err:
-        parallel.run_grouped_in_processes(
-            [1, 3, 5], lambda x: x, _square_unless_three, lambda x, r: None, workers=1
-        )
-    assert "in a worker process" in "".join(err.value.__notes__)

@@ -61,7 +61,7 @@ from baxter_jax.util.io import (
     write_json_atomic,
     write_text_atomic,
 )
-from baxter_jax.util.parallel import default_workers, run_grouped, run_grouped_in_processes
+from baxter_jax.util.parallel import default_workers, run_grouped
 from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["STAGES", "run_experiment"]
@@ -166,68 +166,8 @@ def _pick_best(runs: list[dict[str, Any]], strict: bool) -> dict[str, Any]:
     return min(pool or runs, key=lambda r: r["energy_J"])
 
 
-def _optimize_one(run: _Run, unit: tuple[str, str, int]) -> dict[str, Any]:
-    """One optimization of the optimize stage (its folder; resumed where it holds a run) and its
-    record for results.json, the optimum re-evaluated in float64."""
-    from baxter_jax.studies.optimization import optimize
-
-    cfg = run.experiment.optimize
-    preset, method, seed = unit
-    folder = run.out / "optimize" / preset / method / f"seed{seed}"
-    kwargs = {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
-    best = optimize(
-        method,
-        preset,
-        seed,
-        cfg.budget,
-        options=dict(getattr(cfg, method)),
-        evaluator=run.evaluator,
-        penalty_weight_J=cfg.penalty_weight_J,
-        progress=False,
-        **kwargs,
-    )
-    rec = run.record(best["B"], best["C"], f"{preset}/{method}/seed{seed}")
-    return {
-        "preset": preset,
-        "method": method,
-        "seed": seed,
-        "energy_J": rec["energy_J"],
-        "energy_run_dtype_J": best["best_energy_J"],
-        "objective_J": best["objective_J"],
-        "B": best["B"],
-        "C": best["C"],
-        "feasible_strict": feasible(rec),
-        "evaluations": best["evaluations"],
-        "gradient_evaluations": best["gradient_evaluations"],
-        "wall_s": best["wall_s"],
-        "reason": best["reason"],
-        "distinct_minima": len(best.get("minima", [])) or None,
-        "report": rec,
-        "folder": str(folder.relative_to(run.out)),
-    }
-
-
-def _optimize_in_process(job: tuple[Experiment, str, tuple[str, str, int]]) -> dict[str, Any]:
-    """:func:`_optimize_one` in a worker process (``run_grouped_in_processes``)."""
-    experiment, out, unit = job
-    return _optimize_one(_Run(experiment, Path(out), {}, False), unit)
-
-
-def runs_in_processes() -> bool:
-    """Whether the optimize stage's runs go side by side in processes rather than threads.
-
-    On a GPU a run's time is mostly host-side tracing under Python's GIL, which threads take in
-    turns (four CMA-ES runs of the strict preset as processes on one H100, warm cache: 18.2 s
-    each at once against 14.5 s alone); on the CPU the runs are bound by evaluation, which
-    threads already share, and they keep one XLA:CPU thread pool.
-    """
-    import jax
-
-    return default_workers() > 1 and jax.default_backend() != "cpu"
-
-
 def _optimize(run: _Run) -> None:
-    from baxter_jax.studies.optimization import program_group
+    from baxter_jax.studies.optimization import optimize, program_group
 
     cfg = run.experiment.optimize
     units = [(p, m, s) for p in cfg.presets for m in cfg.methods for s in cfg.seeds]
@@ -246,11 +186,44 @@ def _optimize(run: _Run) -> None:
             r = done[key]
             bar.update(finished[0], f"{key}: {r['energy_J']:.4f} J in {r['wall_s']:.1f} s")
 
-    def keep(unit: tuple[str, str, int], record: dict[str, Any]) -> None:
+    def one(unit: tuple[str, str, int]) -> None:
+        preset, method, seed = unit
+        key = key_of(unit)
+        folder = run.out / "optimize" / preset / method / f"seed{seed}"
+        kwargs = {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
+        best = optimize(
+            method,
+            preset,
+            seed,
+            cfg.budget,
+            options=dict(getattr(cfg, method)),
+            evaluator=run.evaluator,
+            penalty_weight_J=cfg.penalty_weight_J,
+            progress=False,
+            **kwargs,
+        )
+        rec = run.record(best["B"], best["C"], key)
         with lock:
-            done[key_of(unit)] = record
+            done[key] = {
+                "preset": preset,
+                "method": method,
+                "seed": seed,
+                "energy_J": rec["energy_J"],
+                "energy_run_dtype_J": best["best_energy_J"],
+                "objective_J": best["objective_J"],
+                "B": best["B"],
+                "C": best["C"],
+                "feasible_strict": feasible(rec),
+                "evaluations": best["evaluations"],
+                "gradient_evaluations": best["gradient_evaluations"],
+                "wall_s": best["wall_s"],
+                "reason": best["reason"],
+                "distinct_minima": len(best.get("minima", [])) or None,
+                "report": rec,
+                "folder": str(folder.relative_to(run.out)),
+            }
             run.save()
-            show(key_of(unit))
+            show(key)
 
     for unit in units:
         if key_of(unit) in done:
@@ -258,18 +231,7 @@ def _optimize(run: _Run) -> None:
     todo = [u for u in units if key_of(u) not in done]
     # Runs that share compiled programs run one after another; the others side by side.
     groups = {u: program_group(u[1], u[0], run.evaluator, cfg.penalty_weight_J) for u in todo}
-    if runs_in_processes():
-        jobs = [(run.experiment, str(run.out), u) for u in todo]
-        run_grouped_in_processes(
-            jobs,
-            lambda job: groups[job[2]],
-            _optimize_in_process,
-            lambda job, record: keep(job[2], record),
-            initializer=schedule.apply_jax_settings,
-            initargs=(schedule.jax_settings(),),
-        )
-    else:
-        run_grouped(todo, groups.__getitem__, lambda u: keep(u, _optimize_one(run, u)))
+    run_grouped(todo, groups.__getitem__, one)
     ordered = {key_of(u): done[key_of(u)] for u in units}  # the config's order, as one at a time
     done.clear()
     done.update(ordered)

@@ -27,22 +27,13 @@ import os
 import pickle
 import queue as queue_module
 import sys
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from baxter_jax.util.parallel import exit_with_parent
-
-__all__ = [
-    "DEPENDS",
-    "INLINE",
-    "OWNS",
-    "PRIORITY",
-    "apply_jax_settings",
-    "jax_settings",
-    "run_side_by_side",
-]
+__all__ = ["DEPENDS", "INLINE", "OWNS", "PRIORITY", "jax_settings", "run_side_by_side"]
 
 # What each stage reads of the others' results (a stage not run counts as ready).
 DEPENDS: dict[str, tuple[str, ...]] = {
@@ -100,15 +91,6 @@ def jax_settings() -> dict[str, Any]:
     return {name: getattr(jax.config, name) for name in _SETTINGS}
 
 
-def apply_jax_settings(settings: dict[str, Any]) -> None:
-    """Configure this (new) process's JAX as :func:`jax_settings` found the caller's."""
-    import jax
-
-    for name, value in settings.items():
-        if value is not None:
-            jax.config.update(name, value)
-
-
 def owned(results: dict[str, Any], stage: str) -> dict[str, Any]:
     """The part of ``results`` that ``stage`` writes."""
     return {key: results[key] for key in OWNS[stage] if key in results}
@@ -131,6 +113,20 @@ class _LineStream:
         return False
 
 
+def _exit_with_parent() -> None:
+    """End this process when the one that started it ends: a killed run leaves no stage writing
+    into its folder, where a resumed run (which takes the folder's lock anew) would meet it."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the parent has exited
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="baxter-jax-parent-watch").start()
+
+
 def _stage_process(
     stage: str,
     experiment: Any,
@@ -141,8 +137,12 @@ def _stage_process(
     messages: Any,
 ) -> None:
     """A stage in a process of its own; everything it reports goes to ``messages``."""
-    exit_with_parent()
-    apply_jax_settings(settings)
+    _exit_with_parent()
+    import jax
+
+    for name, value in settings.items():
+        if value is not None:
+            jax.config.update(name, value)
     from baxter_jax.pipeline import runner
 
     try:
