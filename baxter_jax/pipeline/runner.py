@@ -66,17 +66,7 @@ from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["STAGES", "run_experiment"]
 
-STAGES = (
-    "references",
-    "optimize",
-    "sensitivity",
-    "stepsize",
-    "export",
-    "experiment",
-    "identify",
-    "figures",
-    "report",
-)
+STAGES = schedule.STAGES  # the stages, in the order one after another runs them
 REFERENCES = {
     "nominal": params.COEFFICIENT_SETS["nominal"],
     "paper-ga": params.COEFFICIENT_SETS["paper-ga"],

@@ -17,7 +17,7 @@ its own, up to ``workers`` at a time, while the calling process stays the only w
   already running have finished and been saved.
 
 The cheap stages of :data:`INLINE` run in the calling process. ``BAXTER_JAX_WORKERS=1`` runs
-every stage there, one after another in :data:`~baxter_jax.pipeline.runner.STAGES` order.
+every stage there, one after another in :data:`STAGES` order.
 """
 
 from __future__ import annotations
@@ -35,6 +35,18 @@ from typing import Any
 
 __all__ = ["DEPENDS", "INLINE", "OWNS", "PRIORITY", "jax_settings", "run_side_by_side"]
 
+# The stages of a run, in the order one after another runs them.
+STAGES = (
+    "references",
+    "optimize",
+    "sensitivity",
+    "stepsize",
+    "export",
+    "experiment",
+    "identify",
+    "figures",
+    "report",
+)
 # What each stage reads of the others' results (a stage not run counts as ready).
 DEPENDS: dict[str, tuple[str, ...]] = {
     "references": (),
@@ -45,16 +57,7 @@ DEPENDS: dict[str, tuple[str, ...]] = {
     "experiment": ("optimize",),
     "identify": (),
     "figures": ("references", "optimize"),
-    "report": (
-        "references",
-        "optimize",
-        "sensitivity",
-        "stepsize",
-        "export",
-        "experiment",
-        "identify",
-        "figures",
-    ),
+    "report": STAGES[:-1],
 }
 # The top-level keys of results.json that each stage writes (and nothing else does).
 OWNS: dict[str, tuple[str, ...]] = {
