@@ -20,9 +20,11 @@ results folder and can be interrupted and resumed (``--resume DIR``) without los
 8. ``figures``: PNG plots of trajectories, torques, power, convergence and energies (``plots/``);
 9. ``report``: ``report.md``, study vs ours, every number read from ``results.json``.
 
-Independent stages run side by side, each in a process of its own (:mod:`baxter_jax.pipeline.schedule`).
-``results.json`` holds the effective config, the provenance (versions, device, command), the
-wall time of every stage and of the run (``total_wall_s``; ``part_wall_s`` per part), its XLA compilations and their time (``compilations``, ``compile_s``,
+Independent stages run side by side, each in a process of its own
+(:mod:`baxter_jax.pipeline.schedule`). ``results.json`` holds the effective config, the
+provenance (versions, device, command), the wall time of every stage and of the run
+(``total_wall_s``; ``part_wall_s`` per part), its XLA compilations and their time
+(``compilations``, ``compile_s``,
 persistent-cache ``cache_hits``, :mod:`baxter_jax.util.compilation`) and every number; it is
 rewritten after each finished unit of work, and a resumed run skips what it records as done. ``config.toml`` is the effective config
 (``baxter-jax run DIR/config.toml`` repeats the run).
@@ -698,13 +700,15 @@ def _run_stages(
     run.clock = (start, walls)
     run.save()  # first: a folder holding results.json is resumable, whatever a kill left out
     write_text_atomic(out / "config.toml", to_toml(experiment))
+
+    def numbered(stage: str) -> str:
+        return f"[{STAGES.index(stage) + 1}/{len(STAGES)}] {stage}"
+
     todo = [s for s in STAGES if not _skipped(experiment, s)]
-    for i, stage in enumerate(todo):
+    for stage in todo:
         state = results["stages"].get(stage, {})
         if state.get("status") == "done":
-            run.log(
-                f"[{i + 1}/{len(todo)}] {stage}: done earlier ({state['wall_s']:.1f} s), skipped"
-            )
+            run.log(f"{numbered(stage)}: done earlier ({state['wall_s']:.1f} s), skipped")
     todo = [s for s in todo if results["stages"].get(s, {}).get("status") != "done"]
 
     def finished(stage: str, wall_s: float, counts: dict[str, Any], notes: list[str]) -> None:
@@ -722,7 +726,7 @@ def _run_stages(
         run.save()
 
     def inline(stage: str) -> None:
-        run.log(f"[{STAGES.index(stage) + 1}/{len(STAGES)}] {stage}")
+        run.log(numbered(stage))
         finished(stage, *run_stage(run, stage))
 
     workers = default_workers()
@@ -746,9 +750,7 @@ def _run_stages(
             start_args=lambda stage: (experiment, str(out), results, progress),
             on_save=merged,
             on_done=done,
-            on_start=lambda stage: run.log(
-                f"[{STAGES.index(stage) + 1}/{len(STAGES)}] {stage} (in a process of its own)"
-            ),
+            on_start=lambda stage: run.log(f"{numbered(stage)} (in a process of its own)"),
         )
     run.log(
         f"finished in {time.perf_counter() - start:.1f} s "
