@@ -230,6 +230,9 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
         assert row["gap_percent"] == pytest.approx(expected)
         if row["feasible"]:  # the policy's output is one of the optimum's candidates
             assert row["gap_percent"] >= -1e-4
+        if row["refined_feasible"]:  # and so is its refinement: the best point known
+            assert row["optimum_feasible"] and row["refined_gap_percent"] >= 0.0
+            assert row["optimum_energy_J"] <= row["refined_energy_J"]
     # B and C are the study's convention: re-evaluating them at 1201 samples gives energy_J
     ev = learn.evaluator_for(learn.load_config(config, quick=True), params.N_SAMPLES)
     move = Move(
@@ -250,6 +253,8 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     B, _ = learn.solver(policy, learn.evaluator_for(loaded, loaded.train.n_samples))(net, move)
     np.testing.assert_allclose(np.asarray(B), rows[0]["B"], rtol=1e-6)
     assert summary["heldout"]["refined"]["iterations"] == 2
+    won = summary["heldout"]["optimum_lane_won"]
+    assert sum(won.values()) == 3 and "refined_policy" in won
     assert summary["heldout"]["timings_s"]["refined_policy_and_report_per_move"] > 0
     assert main(["learn", str(config), "--quick", "--out", str(out)]) == 2  # not overwritten
     assert "already holds a run; continue it with --resume" in capsys.readouterr().err
@@ -439,3 +444,37 @@ def test_solver_refines_any_batch_shape_and_one_head_is_the_policy():
     u_B, u_C = learn.box_units(B1, C1, moves.t_final_s, "hull")
     assert np.all((np.asarray(u_B) >= -1e-4) & (np.asarray(u_B) <= 1 + 1e-4))
     assert np.all((np.asarray(u_C) >= 0) & (np.asarray(u_C) <= 1))
+
+
+def test_learn_valleys_groups_moves_by_their_far_coordinates(tmp_path):
+    """benchmarks/learn_valleys.py on held-out rows built with known distances: move i has i of
+    its 14 unit coordinates 0.3 of the box away from the optimum's, the others 0.05."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "learn_valleys", ROOT / "benchmarks" / "learn_valleys.py"
+    )
+    valleys = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(valleys)
+    config = learn.LearnConfig()
+    (tmp_path / "config.json").write_text(json.dumps({"config": config.to_dict()}))
+    rows = []
+    for i, t_f in enumerate((6.5, 9.0, 13.0)):
+        u_opt = np.full(14, 0.4)
+        u_pol = u_opt + np.where(np.arange(14) < i, 0.3, 0.05)
+        row = {"t_final_s": t_f, "feasible": True, "optimum_feasible": True}
+        for prefix, u in (("", u_pol), ("optimum_", u_opt)):
+            B, C = learn.box_coefficients(
+                jnp.asarray(u[:7]), jnp.asarray(u[7:]), jnp.asarray(t_f), config.policy.box
+            )
+            row[prefix + "B"], row[prefix + "C"] = np.asarray(B).tolist(), np.asarray(C).tolist()
+        row.update(gap_percent=float(i), refined_gap_percent=0.5 * i, refined_feasible=True)
+        rows.append(row)
+    (tmp_path / "heldout.json").write_text(json.dumps(rows))
+    out = tmp_path / "valleys.json"
+    assert valleys.main(["--policy", str(tmp_path), "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert [g["far_coordinates"] for g in record["groups"]] == [0, 1, 2]
+    assert [g["mean_gap_percent"] for g in record["groups"]] == [0.0, 1.0, 2.0]
+    assert [g["mean_refined_gap_percent"] for g in record["groups"]] == [0.0, 0.5, 1.0]
+    np.testing.assert_allclose(record["mean_distance_per_coordinate"][2:], 0.05, atol=1e-5)

@@ -31,7 +31,7 @@ learning.md), never crossed (also in float32), and a small quadratic penalty on 
 excess keeps the logits from running away beyond it. ``"sigmoid"``: ``m + (1 - 2 m)
 sigmoid(z)``, whose gradient vanishes towards the bounds.
 
-**Several heads** (``policy.heads = K``, default 8): the network proposes K candidate
+**Several heads** (``policy.heads = K``, default 16): the network proposes K candidate
 trajectories per move and is trained on the relaxed winner-takes-all objective (the best
 candidate's, plus a small share of their mean), so near-equal alternative solutions can live
 in different heads instead of being averaged; :func:`solver` keeps a move's best candidate
@@ -235,7 +235,7 @@ class PolicyConfig(_Section):
     activation: str = "silu"
     box: str = "hull"
     output: str = "clip"
-    heads: int = 8
+    heads: int = 16
 
     def __post_init__(self) -> None:
         if isinstance(self.hidden, str) or not isinstance(self.hidden, (list, tuple)):
@@ -1138,8 +1138,8 @@ def policy_report(
     and their report under ``final_evaluator`` (e.g. 1201 samples), with the heads chosen cheaply.
 
     With K heads, each move's head is chosen (feasible first, then by the constrained objective)
-    under ``choice_evaluator``, a coarser grid (e.g. 101 samples: K reports of 101 samples cost
-    about K / 12 of one of 1201), and only that head gets the fine report. A head that is
+    under ``choice_evaluator``, a coarser grid (e.g. 51 samples: K reports of 51 samples cost
+    about K / 24 of one of 1201), and only that head gets the fine report. A head that is
     feasible on the coarse grid can exceed a limit between its samples: where the fine report is
     not strictly feasible, the move's K heads are ranked again under ``final_evaluator`` (the
     choice :func:`solver` makes with it), for the first ``ceil(fallback_fraction * n)`` such
@@ -1412,6 +1412,20 @@ def evaluate_heldout(
     best = jax.block_until_ready(best)
     optimum_s = time.perf_counter() - t0
     optimum = final_ev.report(best["B"], best["C"], moves)
+    refined_won = np.zeros(m, bool)
+    if refined is not None:
+        # the refined policy is a candidate too (the optimum is the best point known): ranked
+        # against the batched optimum at 1201 samples as the optimum's own lanes are
+        B_r, C_r, report_r = refined[:3]
+        both = EnergyReport(*(jnp.stack([o, r], axis=1) for o, r in zip(optimum, report_r)))
+        won = _rank(both, weight)[0] == 1
+
+        def pick(o: Array, r: Array) -> Array:
+            return jnp.where(won.reshape((m,) + (1,) * (o.ndim - 1)), r, o)
+
+        best = {**best, "B": pick(best["B"], B_r), "C": pick(best["C"], C_r)}
+        optimum = EnergyReport(*(pick(o, r) for o, r in zip(optimum, report_r)))
+        refined_won = np.asarray(won)
 
     e_pol, e_opt = np.asarray(report.energy_J, float), np.asarray(optimum.energy_J, float)
     f_pol, f_opt = np.asarray(report.feasible), np.asarray(optimum.feasible)
@@ -1440,10 +1454,11 @@ def evaluate_heldout(
     stats: dict[str, Any] = {
         "moves": m,
         "optimum_lane_won": {
-            "uniform_start": int((lane < 0).sum()),
-            "box_centre": int(((lane == 0) | (lane == k + 1)).sum()),
-            "policy_output_refined": int(((lane >= 1) & (lane <= k)).sum()),
-            "policy_output_as_is": int((lane > k + 1).sum()),
+            "uniform_start": int((lane < 0)[~refined_won].sum()),
+            "box_centre": int(((lane == 0) | (lane == k + 1))[~refined_won].sum()),
+            "policy_output_refined": int(((lane >= 1) & (lane <= k))[~refined_won].sum()),
+            "policy_output_as_is": int((lane > k + 1)[~refined_won].sum()),
+            "refined_policy": int(refined_won.sum()),
         },
         "optimum_feasible": int(f_opt.sum()),
         "policy_feasible": int(f_pol.sum()),
