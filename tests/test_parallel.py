@@ -34,34 +34,6 @@ def test_groups_run_in_order_side_by_side_and_results_keep_the_items_order():
     assert len({name for *_, name in seen}) == 3  # the groups side by side
 
 
-def test_rest_side_by_side_starts_a_groups_others_after_its_first():
-    spans: dict[tuple[str, int], tuple[float, float, str]] = {}
-    lock = threading.Lock()
-
-    def fn(item):
-        t0 = time.perf_counter()
-        time.sleep(0.1)
-        with lock:
-            spans[item] = (t0, time.perf_counter(), threading.current_thread().name)
-        return item
-
-    items = [("a", 0), ("a", 1), ("a", 2), ("a", 3), ("b", 0), ("b", 1)]
-    out = parallel.run_grouped(items, lambda it: it[0], fn, workers=4, rest_side_by_side=True)
-    assert out == items
-    for group, n in (("a", 4), ("b", 2)):
-        first_end = spans[(group, 0)][1]
-        assert all(spans[(group, i)][0] >= first_end for i in range(1, n))
-    # a's three others overlap in time, in three threads
-    others = [spans[("a", i)] for i in (1, 2, 3)]
-    assert max(s for s, _, _ in others) < min(e for _, e, _ in others)
-    assert len({name for *_, name in others}) == 3
-    # one group of three: still its first, then the other two side by side
-    spans.clear()
-    parallel.run_grouped(items[:3], lambda it: "a", fn, workers=2, rest_side_by_side=True)
-    assert min(spans[("a", 1)][0], spans[("a", 2)][0]) >= spans[("a", 0)][1]
-    assert spans[("a", 1)][0] < spans[("a", 2)][1] and spans[("a", 2)][0] < spans[("a", 1)][1]
-
-
 def test_an_error_stops_new_items_and_is_raised():
     ran: list[int] = []
 
@@ -76,12 +48,6 @@ def test_an_error_stops_new_items_and_is_raised():
     assert ran == [0, 1]
     with pytest.raises(RuntimeError, match="item 1 failed"):
         parallel.run_grouped([0, 1, 2, 3], lambda i: i % 2, fn, workers=2)
-    ran.clear()
-    with pytest.raises(RuntimeError, match="item 1 failed"):
-        parallel.run_grouped([0, 1, 2, 3], lambda i: 0, fn, workers=1, rest_side_by_side=True)
-    assert ran == [0, 1]
-    with pytest.raises(RuntimeError, match="item 1 failed"):
-        parallel.run_grouped([0, 1, 2, 3], lambda i: 0, fn, workers=3, rest_side_by_side=True)
 
 
 def test_the_number_of_workers_comes_from_the_environment(monkeypatch):
@@ -104,19 +70,17 @@ def test_runs_side_by_side_equal_the_same_runs_one_at_a_time():
         "ga": {"population_size": 20, "n_subpopulations": 2, "max_generations": 4},
         "cmaes": {"population_size": 10, "max_generations": 4},
     }
-    units = [("strict", "ga", 0), ("paper", "cmaes", 1), ("strict", "ga", 1), ("strict", "ga", 2)]
+    units = [("strict", "ga", 0), ("paper", "cmaes", 1), ("strict", "ga", 1)]
     groups = {u: program_group(u[1], u[0], ev) for u in units}
-    assert groups[units[0]] == groups[units[2]] == groups[units[3]] != groups[units[1]]
+    assert groups[units[0]] == groups[units[2]] != groups[units[1]]
 
     def one(unit):
         preset, method, seed = unit
         return optimize(method, preset, seed, options=small[method], evaluator=ev, progress=False)
 
     together = parallel.run_grouped(units, groups.__getitem__, one, workers=2)
-    # the GA's seeds 1 and 2 side by side, once seed 0 has compiled their programs
-    mixed = parallel.run_grouped(units, groups.__getitem__, one, workers=3, rest_side_by_side=True)
     alone = [one(u) for u in units]
-    for a, b in [*zip(together, alone, strict=True), *zip(mixed, alone, strict=True)]:
+    for a, b in zip(together, alone, strict=True):
         assert a["best_energy_J"] == b["best_energy_J"]
         np.testing.assert_array_equal(a["B"], b["B"])
         np.testing.assert_array_equal(a["C"], b["C"])

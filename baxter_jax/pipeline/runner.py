@@ -221,10 +221,9 @@ def _optimize(run: _Run) -> None:
         if key_of(unit) in done:
             show(key_of(unit))
     todo = [u for u in units if key_of(u) not in done]
-    # Runs side by side; of the runs that share compiled programs, the first compiles them
-    # before the others start.
+    # Runs that share compiled programs run one after another; the others side by side.
     groups = {u: program_group(u[1], u[0], run.evaluator, cfg.penalty_weight_J) for u in todo}
-    run_grouped(todo, groups.__getitem__, one, rest_side_by_side=True)
+    run_grouped(todo, groups.__getitem__, one)
     ordered = {key_of(u): done[key_of(u)] for u in units}  # the config's order, as one at a time
     done.clear()
     done.update(ordered)

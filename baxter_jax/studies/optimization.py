@@ -145,8 +145,7 @@ def program_group(
     box: tuple[Any, Any] | None = None,
 ) -> Hashable:
     """Equal for :func:`optimize` runs that use the same compiled programs (the box and the seed
-    are inputs of them): :func:`baxter_jax.util.parallel.run_grouped` runs the first of these
-    before the others."""
+    are inputs of them): :func:`baxter_jax.util.parallel.run_grouped` runs these one after another."""
     formulation = (
         Formulation(preset)
         if penalty_weight_J is None

@@ -1,11 +1,10 @@
-"""Independent work side by side: groups of items in threads, a group's first item first.
+"""Independent work side by side: groups of items in threads, items of a group in order.
 
 A study's runs are independent, but each new program costs seconds of XLA compilation (on a GPU
 most of a run's time), which runs on one host core while the others wait. XLA compiles and
 executes without Python's GIL, so runs that need different programs can compile and run at the
-same time in threads. Runs that share programs go into one group, whose first item runs before
-the others start, so that they find its programs compiled instead of compiling them again beside
-it; then they run one after another, or (``rest_side_by_side``) side by side.
+same time in threads. Runs that share programs go into one group and run one after another, so
+that the second finds the first's programs compiled instead of compiling them again beside it.
 
 Each item computes exactly what it computes alone (the same programs on the same inputs), so
 results do not depend on the number of workers. ``BAXTER_JAX_WORKERS`` sets that number (1: one
@@ -46,42 +45,30 @@ def run_grouped(
     group_of: Callable[[T], Hashable],
     fn: Callable[[T], R],
     workers: int | None = None,
-    *,
-    rest_side_by_side: bool = False,
 ) -> list[R]:
     """``[fn(item) for item in items]``, groups side by side in up to ``workers`` threads.
 
-    Items with equal ``group_of(item)`` form a group; groups are taken in the order of their
-    first item, and a group's first item runs before any other of the group starts. Then its
-    other items run one after another in their order, in the same thread, or, with
-    ``rest_side_by_side``, each in whichever thread is free (they share the first's compiled
-    programs, and on a GPU one run's host-side work fills another's gaps). Results come back in
-    the items' order. After an item raises, no further item starts; the running ones finish and
-    the first error is raised (also a KeyboardInterrupt of the waiting thread: the threads are
-    daemons, so the process can exit without waiting for them).
+    Items with equal ``group_of(item)`` run one after another in their order, in one thread;
+    groups are taken in the order of their first item. Results come back in the items' order.
+    After an item raises, no further item starts; the running ones finish and the first error
+    is raised (also a KeyboardInterrupt of the waiting thread: the threads are daemons, so the
+    process can exit without waiting for them).
     """
     workers = default_workers() if workers is None else workers
     groups: dict[Hashable, list[int]] = {}
     for i, item in enumerate(items):
         groups.setdefault(group_of(item), []).append(i)
-    many = len(groups) > 1 or (rest_side_by_side and len(items) > 2)
-    if workers <= 1 or not many:
+    if workers <= 1 or len(groups) <= 1:
         return [fn(item) for item in items]
-    # the queue holds runs of indices that one thread takes in order: a group's first item (with
-    # the rest of the group behind it, unless rest_side_by_side), and later its released items
-    queue: list[list[int]] = [([g[0]] if rest_side_by_side else g) for g in groups.values()]
-    later = {g[0]: g[1:] for g in groups.values() if rest_side_by_side and len(g) > 1}
-    pending = [len(items)]  # items not finished
+    queue = list(groups.values())
     results: list[R | None] = [None] * len(items)
     errors: list[BaseException] = []
-    ready, stop = threading.Condition(), threading.Event()
+    lock, stop = threading.Lock(), threading.Event()
 
     def worker() -> None:
-        while True:
-            with ready:
-                while not queue and pending[0] > 0 and not stop.is_set():
-                    ready.wait(0.2)
-                if stop.is_set() or not queue:
+        while not stop.is_set():
+            with lock:
+                if not queue:
                     return
                 indices = queue.pop(0)
             for i in indices:
@@ -90,19 +77,14 @@ def run_grouped(
                 try:
                     results[i] = fn(items[i])
                 except BaseException as error:  # noqa: BLE001 - re-raised in the caller
-                    with ready:
+                    with lock:
                         errors.append(error)
-                        stop.set()
-                        ready.notify_all()
+                    stop.set()
                     return
-                with ready:
-                    pending[0] -= 1
-                    queue.extend([j] for j in later.pop(i, ()))
-                    ready.notify_all()
 
     threads = [
         threading.Thread(target=worker, daemon=True, name=f"baxter-jax-worker-{k}")
-        for k in range(min(workers, len(items) if rest_side_by_side else len(groups)))
+        for k in range(min(workers, len(groups)))
     ]
     for thread in threads:
         thread.start()
