@@ -37,8 +37,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)  # the float64 records, as reproduce enables it
 
     from baxter_jax.pipeline.experiment import load
-    from baxter_jax.pipeline.runner import _Run
-    from baxter_jax.studies.optimization import optimize
+    from baxter_jax.pipeline.runner import _Run, optimize_run
     from baxter_jax.util.compilation import count_compilations
     from baxter_jax.util.info import run_info
     from baxter_jax.util.io import write_json_atomic
@@ -55,17 +54,8 @@ def main(argv=None) -> int:
         for preset, method, seed in units:
             with count_compilations() as counts:
                 t0 = time.perf_counter()
-                best = optimize(
-                    method,
-                    preset,
-                    seed,
-                    cfg.budget,
-                    options=dict(getattr(cfg, method)),
-                    evaluator=run.evaluator,
-                    penalty_weight_J=cfg.penalty_weight_J,
-                    progress=False,
-                    out_dir=scratch / f"pass{rep}" / preset / method / f"seed{seed}",
-                )
+                folder = scratch / f"pass{rep}" / preset / method / f"seed{seed}"
+                best = optimize_run(run, preset, method, seed, out_dir=folder)
                 t1 = time.perf_counter()
                 record = run.record(best["B"], best["C"], f"{preset}/{method}/seed{seed}")
                 t2 = time.perf_counter()

@@ -158,8 +158,27 @@ def _pick_best(runs: list[dict[str, Any]], strict: bool) -> dict[str, Any]:
     return min(pool or runs, key=lambda r: r["energy_J"])
 
 
+def optimize_run(run: _Run, preset: str, method: str, seed: int, **folder: Any) -> dict[str, Any]:
+    """One run of the optimize stage, with the experiment's budget, options and penalty weight
+    (``folder``: ``out_dir=`` or ``resume_dir=``); benchmarks/optimize_runs.py times these."""
+    from baxter_jax.studies.optimization import optimize
+
+    cfg = run.experiment.optimize
+    return optimize(
+        method,
+        preset,
+        seed,
+        cfg.budget,
+        options=dict(getattr(cfg, method)),
+        evaluator=run.evaluator,
+        penalty_weight_J=cfg.penalty_weight_J,
+        progress=False,
+        **folder,
+    )
+
+
 def _optimize(run: _Run) -> None:
-    from baxter_jax.studies.optimization import optimize, program_group
+    from baxter_jax.studies.optimization import program_group
 
     cfg = run.experiment.optimize
     units = [(p, m, s) for p in cfg.presets for m in cfg.methods for s in cfg.seeds]
@@ -183,17 +202,7 @@ def _optimize(run: _Run) -> None:
         key = key_of(unit)
         folder = run.out / "optimize" / preset / method / f"seed{seed}"
         kwargs = {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
-        best = optimize(
-            method,
-            preset,
-            seed,
-            cfg.budget,
-            options=dict(getattr(cfg, method)),
-            evaluator=run.evaluator,
-            penalty_weight_J=cfg.penalty_weight_J,
-            progress=False,
-            **kwargs,
-        )
+        best = optimize_run(run, preset, method, seed, **kwargs)
         rec = run.record(best["B"], best["C"], key)
         with lock:
             done[key] = {
