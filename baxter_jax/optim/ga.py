@@ -41,6 +41,7 @@ outside JAX, ``init(..., values=)`` takes the values of ``initial_population``. 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -220,9 +221,28 @@ def _best(population: jax.Array, fitness: jax.Array) -> tuple[jax.Array, jax.Arr
 def _initial(key: jax.Array, problem: BoxProblem, config: Config) -> tuple[jax.Array, jax.Array]:
     """The state's key and the uniform initial population (S, m, d), scaled variables."""
     lower, upper = problem.scaled_bounds()
-    key, k0 = jax.random.split(as_raw_key(key))
     shape = (config.n_subpopulations, config.subpopulation_size, problem.dim)
+    return _uniform_population(as_raw_key(key), lower, upper, shape)
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def _uniform_population(
+    key: jax.Array, lower: jax.Array, upper: jax.Array, shape: tuple[int, int, int]
+) -> tuple[jax.Array, jax.Array]:
+    # one program, not a dozen op-by-op ones compiled in every process
+    key, k0 = jax.random.split(key)
     return key, jax.random.uniform(k0, shape, lower.dtype, lower, upper)
+
+
+@functools.partial(jax.jit, static_argnames=("stall_generations",))
+def _initial_best(
+    population: jax.Array, f: jax.Array, stall_generations: int
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """(fitness (S, m), best_x, best_f, best_history) of the evaluated initial population."""
+    fitness = f.reshape(population.shape[:2])
+    best_x, best_f = _best(population, fitness)
+    history = jnp.full((stall_generations + 1,), jnp.nan, f.dtype).at[-1].set(best_f)
+    return fitness, best_x, best_f, history
 
 
 def initial_population(
@@ -245,9 +265,7 @@ def init(
     key, population = _initial(key, problem, config)
     flat = population.reshape(-1, problem.dim)
     f = evaluate_scaled(flat, problem) if values is None else clean_values(values, flat)
-    fitness = f.reshape(population.shape[:2])
-    best_x, best_f = _best(population, fitness)
-    history = jnp.full((config.stall_generations + 1,), jnp.nan, f.dtype).at[-1].set(best_f)
+    fitness, best_x, best_f, history = _initial_best(population, f, config.stall_generations)
     return State(
         key=key,
         population=population,

@@ -10,10 +10,12 @@ import functools
 import inspect
 import os
 import warnings
+import weakref
 from collections.abc import Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from baxter_jax import params
@@ -96,10 +98,23 @@ def evaluate_rows(evaluator: Evaluator, B: np.ndarray, C: np.ndarray) -> EnergyR
     return type(report)(*(np.asarray(f)[:n] for f in report))
 
 
+_ANGLE_STEPS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def largest_angle_step_deg(evaluator: Evaluator, B, C) -> np.ndarray:
-    """The largest change of any joint angle between consecutive samples (deg), (...,)."""
-    q = np.asarray(evaluator.joint_states(np.asarray(B), np.asarray(C))[0])
-    return np.degrees(np.abs(np.diff(q, axis=-2))).max(axis=(-2, -1))
+    """The largest change of any joint angle between consecutive samples (deg), (...,).
+
+    One jitted program per evaluator (and shape): run op by op, the trajectory's two dozen
+    elementwise operations would each compile a program of their own in every process (a
+    warm run recompiled them every time: they are below the persistent cache's threshold)."""
+    if evaluator not in _ANGLE_STEPS:
+
+        def steps(B: jax.Array, C: jax.Array) -> jax.Array:
+            q = evaluator.joint_states(B, C)[0]
+            return jnp.max(jnp.abs(jnp.diff(q, axis=-2)), axis=(-2, -1))
+
+        _ANGLE_STEPS[evaluator] = jax.jit(steps)
+    return np.degrees(np.asarray(_ANGLE_STEPS[evaluator](np.asarray(B), np.asarray(C))))
 
 
 # Device memory per live (candidate, time sample) point, measured on one H100 at the default

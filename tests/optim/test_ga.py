@@ -20,6 +20,7 @@ from optim_problems import (
 )
 
 from baxter_jax.optim import BoxProblem, ga, run
+from baxter_jax.optim.base import evaluate_scaled
 
 CFG = ga.Config()
 NO_MIGRATION = ga.Config(migration_interval=10_000)
@@ -159,3 +160,25 @@ def test_unknown_option_rejected() -> None:
     with pytest.raises(ValueError, match=r"unknown .*\['popsize'\]; allowed: \['population_size'"):
         ga.Config.from_dict({"popsize": 100})
     assert ga.Config.from_dict({"population_size": 100}).subpopulation_size == 25
+
+
+def test_init_is_the_op_by_op_computation_bitwise() -> None:
+    """``init`` runs as two compiled programs around the batched evaluation; its state equals
+    the same steps called one by one outside any jit (split, uniform, evaluate, argmin), as
+    ``init`` called them before."""
+    problem = sphere_in()
+    key = jax.random.PRNGKey(11)
+    state = ga.init(key, problem, CFG)
+    key_next, k0 = jax.random.split(key)
+    lower, upper = problem.scaled_bounds()
+    shape = (CFG.n_subpopulations, CFG.subpopulation_size, problem.dim)
+    population = np.asarray(jax.random.uniform(k0, shape, lower.dtype, lower, upper))
+    fitness = np.asarray(evaluate_scaled(jnp.asarray(population.reshape(-1, problem.dim)), problem))
+    np.testing.assert_array_equal(np.asarray(state.key), np.asarray(key_next))
+    np.testing.assert_array_equal(np.asarray(state.population), population)
+    np.testing.assert_array_equal(np.asarray(state.fitness).reshape(-1), fitness)
+    i = int(np.argmin(fitness))
+    assert float(state.best_f) == fitness[i]
+    np.testing.assert_array_equal(np.asarray(state.best_x), population.reshape(-1, problem.dim)[i])
+    assert np.isnan(np.asarray(state.best_history)[:-1]).all()
+    assert float(np.asarray(state.best_history)[-1]) == fitness[i]
