@@ -108,9 +108,10 @@ def largest_angle_step_deg(evaluator: Evaluator, B, C) -> np.ndarray:
     elementwise operations would each compile a program of their own in every process (a
     warm run recompiled them every time: they are below the persistent cache's threshold)."""
     if evaluator not in _ANGLE_STEPS:
+        owner = weakref.ref(evaluator)  # the cached program must not keep its evaluator alive
 
         def steps(B: jax.Array, C: jax.Array) -> jax.Array:
-            q = evaluator.joint_states(B, C)[0]
+            q = owner().joint_states(B, C)[0]
             return jnp.max(jnp.abs(jnp.diff(q, axis=-2)), axis=(-2, -1))
 
         _ANGLE_STEPS[evaluator] = jax.jit(steps)
