@@ -21,7 +21,6 @@ record (rows, device, versions, command) goes to `--out` (default benchmarks/res
 """
 
 import argparse
-import datetime
 import itertools
 import math
 import sys
@@ -33,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from baxter_jax import Move, learn, params
-from baxter_jax.util.info import run_info
+from baxter_jax.util.info import record_name, run_info
 from baxter_jax.util.io import write_json_atomic
 
 
@@ -166,9 +165,7 @@ def main(argv=None) -> int:
         )
         rows.append(row)
     info = run_info()
-    kind = str(info["device"]["device_kind"]).lower().replace(" ", "-")
-    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S")
-    path = Path(args.out) / f"learn-{kind}-{stamp}.json"
+    path = Path(args.out) / record_name("learn", info)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         path,

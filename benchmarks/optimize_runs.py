@@ -16,7 +16,6 @@ without tracing, compiling or reading the persistent cache. Per run: the wall ti
 from __future__ import annotations
 
 import argparse
-import datetime
 import sys
 import tempfile
 import time
@@ -39,7 +38,7 @@ def main(argv=None) -> int:
     from baxter_jax.pipeline.experiment import load
     from baxter_jax.pipeline.runner import _Run, optimize_run
     from baxter_jax.util.compilation import count_compilations
-    from baxter_jax.util.info import run_info
+    from baxter_jax.util.info import record_name, run_info
     from baxter_jax.util.io import write_json_atomic
 
     experiment = load(args.config)
@@ -81,9 +80,7 @@ def main(argv=None) -> int:
         passes.append(time.perf_counter() - pass_start)
         print(f"pass {rep}: {passes[-1]:.1f} s", file=sys.stderr, flush=True)
     info = run_info()
-    kind = str(info["device"]["device_kind"]).lower().replace(" ", "-")
-    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S")
-    path = Path(args.out) / f"optimize-runs-{kind}-{stamp}.json"
+    path = Path(args.out) / record_name("optimize-runs", info)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         path,

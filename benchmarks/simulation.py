@@ -13,7 +13,6 @@ loop, timed after a warm-up run) and a bare `mj_step` loop with constant control
 """
 
 import argparse
-import datetime
 import json
 import os
 import time
@@ -25,7 +24,7 @@ import numpy as np
 from baxter_jax import box_bounds
 from baxter_jax.physics import control, scene
 from baxter_jax.studies import simulation
-from baxter_jax.util.info import run_info
+from baxter_jax.util.info import record_name, run_info
 
 
 def _counts(text: str) -> list[int]:
@@ -134,9 +133,7 @@ def main() -> None:
         **info,
     }
     os.makedirs(args.out, exist_ok=True)
-    kind = str(info.get("device", {}).get("device_kind", "unknown")).lower().replace(" ", "-")
-    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S")
-    path = os.path.join(args.out, f"simulation-{kind}-{stamp}.json")
+    path = os.path.join(args.out, record_name("simulation", info))
     tmp = path + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(record, fh, indent=1, allow_nan=False)

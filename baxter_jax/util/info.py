@@ -56,6 +56,14 @@ def source_revision() -> str:
     return commit + ("+dirty" if dirty else "")
 
 
+def record_name(prefix: str, info: dict[str, object]) -> str:
+    """A benchmark record's file name: ``PREFIX-DEVICE-KIND-YYYYMMDDTHHMMSS.json`` (UTC), the
+    device kind of ``info`` (:func:`run_info`) lower-cased with dashes."""
+    kind = str(info["device"]["device_kind"]).lower().replace(" ", "-")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%S")
+    return f"{prefix}-{kind}-{stamp}.json"
+
+
 def run_info() -> dict[str, object]:
     """Versions, source revision, device, UTC date and the command line."""
     return {
