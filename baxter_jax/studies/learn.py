@@ -1450,14 +1450,15 @@ def evaluate_heldout(
         }
         for i in range(m)
     ]
-    lane = np.asarray(best["lane"]) - h.starts  # warm lanes: centre, K heads; then as they were
+    # warm lanes: centre, K heads; then as they were (moves the refined policy won: not counted)
+    lane = (np.asarray(best["lane"]) - h.starts)[~refined_won]
     stats: dict[str, Any] = {
         "moves": m,
         "optimum_lane_won": {
-            "uniform_start": int((lane < 0)[~refined_won].sum()),
-            "box_centre": int(((lane == 0) | (lane == k + 1))[~refined_won].sum()),
-            "policy_output_refined": int(((lane >= 1) & (lane <= k))[~refined_won].sum()),
-            "policy_output_as_is": int((lane > k + 1)[~refined_won].sum()),
+            "uniform_start": int((lane < 0).sum()),
+            "box_centre": int(((lane == 0) | (lane == k + 1)).sum()),
+            "policy_output_refined": int(((lane >= 1) & (lane <= k)).sum()),
+            "policy_output_as_is": int((lane > k + 1).sum()),
             "refined_policy": int(refined_won.sum()),
         },
         "optimum_feasible": int(f_opt.sum()),
