@@ -132,6 +132,42 @@ def test_chunk_rows(n, chunk, devices, rows):
     assert sharding.chunk_rows(n, chunk, devices) == rows
 
 
+@pytest.mark.parametrize(
+    ("n", "chunk", "rows"),
+    [
+        (1, 8192, 64),  # a record on a GPU: 64 rows, not a chunk of 8192
+        (64, 8192, 64),
+        (65, 8192, 128),
+        (5000, 8192, 8192),
+        (8193, 8192, 16384),  # beyond one chunk: whole chunks
+        (1, 32, 32),  # the CPU's chunk is below the smallest bucket: whole chunks, as before
+        (33, 32, 64),
+    ],
+)
+def test_bucket_rows(n, chunk, rows):
+    from baxter_jax.util.batching import bucket_rows
+
+    assert bucket_rows(n, chunk) == rows
+    with pytest.raises(ValueError, match="positive row count"):
+        bucket_rows(0, chunk)
+
+
+def test_evaluate_rows_of_a_few_rows_on_a_large_chunk():
+    """A few rows padded to a bucket, not to the evaluator's chunk: the same numbers as the
+    rows evaluated alone."""
+    from baxter_jax.studies.common import evaluate_rows
+
+    ev = Evaluator(dtype="float64", chunk_size=8192)
+    rng = np.random.default_rng(3)
+    B = rng.uniform(0.01, 0.02, (3, 7))
+    C = rng.uniform(2.5, 3.5, (3, 7))
+    rows = evaluate_rows(ev, B, C)
+    for i in range(3):
+        alone = ev.evaluate(B[i], C[i])
+        np.testing.assert_allclose(rows.energy_J[i], alone.energy_J, rtol=1e-13)
+        np.testing.assert_allclose(rows.peak_abs_torque_Nm[i], alone.peak_abs_torque_Nm, rtol=1e-13)
+
+
 def test_batch_mesh_shard_and_gather_round_trip():
     mesh = sharding.batch_mesh()
     assert mesh.axis_names == ("batch",) and mesh.size == len(jax.devices())

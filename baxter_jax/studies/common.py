@@ -27,7 +27,7 @@ from baxter_jax.energy import (
     default_chunk_size,
     default_time_block,
 )
-from baxter_jax.util.batching import pad_to_multiple
+from baxter_jax.util.batching import bucket_rows, pad_to_multiple
 
 __all__ = [
     "MAX_ANGLE_STEP_DEG",
@@ -88,10 +88,12 @@ def _evaluator(
 
 
 def evaluate_rows(evaluator: Evaluator, B: np.ndarray, C: np.ndarray) -> EnergyReport:
-    """``evaluator.evaluate`` of (n, 7) rows, padded to whole chunks so one compile serves all n."""
+    """``evaluator.evaluate`` of (n, 7) rows, padded to a few sizes (:func:`bucket_rows`) so that
+    few compilations serve every n and a handful of rows does not cost a GPU-sized chunk."""
     n = B.shape[0]
-    B, _ = pad_to_multiple(np.asarray(B), evaluator.chunk_size)
-    C, _ = pad_to_multiple(np.asarray(C), evaluator.chunk_size)
+    rows = bucket_rows(n, evaluator.chunk_size)
+    B, _ = pad_to_multiple(np.asarray(B), rows)
+    C, _ = pad_to_multiple(np.asarray(C), rows)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # out-of-box points are reported in bounds_violations
         report = evaluator.evaluate(B, C)

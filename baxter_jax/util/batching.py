@@ -42,6 +42,27 @@ def chunk_rows(n: int, chunk_size: int, n_devices: int = 1) -> int:
     return min(cap, -(-max(n, 1) // k) * k)
 
 
+def bucket_rows(n: int, chunk_size: int, smallest: int = 64) -> int:
+    """Rows to pad n rows to, so that few compiled shapes serve every n: up to ``chunk_size``,
+    the smallest power of two from ``smallest`` that holds n (never more than ``chunk_size``);
+    beyond it, a multiple of ``chunk_size`` (whole chunks).
+
+    A handful of rows (a record, an optimizer's report) then runs as ``smallest`` rows, not as a
+    GPU-sized chunk of thousands; where ``chunk_size <= smallest`` (the CPU) every n up to it
+    pads to ``chunk_size`` as before.
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"bucket_rows needs a positive row count, got {n!r}")
+    if int(chunk_size) != chunk_size or chunk_size < 1:
+        raise ValueError(f"bucket_rows needs a positive integer chunk_size, got {chunk_size!r}")
+    if n >= chunk_size:
+        return -(-n // chunk_size) * chunk_size
+    size = max(1, min(int(smallest), chunk_size))
+    while size < n:
+        size *= 2
+    return min(size, chunk_size)
+
+
 def padded_chunks(x: np.ndarray, chunk_size: int) -> Iterator[tuple[np.ndarray, int]]:
     """Yield ``(chunk, n_valid)``: row chunks of ``x`` (n, d), the last one padded.
 
