@@ -15,7 +15,12 @@ from baxter_jax.cli.common import (
 )
 from baxter_jax.physics.control import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.problem import PRESETS
-from baxter_jax.studies.optimization import DEFAULT_BLOCK_STEPS, METHODS, optimize
+from baxter_jax.studies.optimization import (
+    DEFAULT_BLOCK_STEPS,
+    DEFAULT_CHECKPOINT_SECONDS,
+    METHODS,
+    optimize,
+)
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import (
     dumps_strict,
@@ -71,7 +76,21 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="stop after K steps in total (generations; multistart: blocks of iterations) "
         "without changing the run; finish it later with --resume",
     )
-    parser.add_argument("--checkpoint-every", type=int, default=10, metavar="K")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also save a checkpoint every K steps (default: by time only)",
+    )
+    parser.add_argument(
+        "--checkpoint-seconds",
+        type=float,
+        default=DEFAULT_CHECKPOINT_SECONDS,
+        metavar="S",
+        help="save a checkpoint at the end of a block once S seconds have passed since the last "
+        "(default %(default)s)",
+    )
     parser.add_argument(
         "--block-steps",
         type=int,
@@ -183,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
             out_dir=args.out,
             resume_dir=args.resume,
             checkpoint_every=args.checkpoint_every,
+            checkpoint_seconds=args.checkpoint_seconds,
             block_steps=args.block_steps,
             progress=not args.no_progress,
         )

@@ -1025,6 +1025,7 @@ def run(
     callback: Callable[[int, Any, dict[str, float]], bool | None] | None = None,
     checkpoint_dir: str | os.PathLike[str] | None = None,
     checkpoint_every: int = 0,
+    checkpoint_seconds: float | None = None,
     checkpoint_extra: Callable[[], dict[str, Any]] | None = None,
     on_checkpoint: Callable[[dict[str, list]], None] | None = None,
     block_steps: int = 1,
@@ -1045,6 +1046,9 @@ def run(
             ``checkpoint_every`` steps and at the end, and a run finds its checkpoint there and
             resumes from it. A resumed run gives bit-identical states to an uninterrupted run.
         checkpoint_every: save every k steps (0: only at the end).
+        checkpoint_seconds: also save at the end of a block once this many seconds have passed
+            since the last save (or the run's start); None: no such saves. Where steps take
+            milliseconds (a GPU) a save every few steps would cost more than the steps.
         checkpoint_extra: ``() -> dict`` of JSON data saved in each checkpoint (its ``extra``,
             read back by :func:`read_checkpoint`), e.g. the caller's wall time so far.
         on_checkpoint: called with the history after each checkpoint is saved.
@@ -1066,6 +1070,8 @@ def run(
     """
     check_range("max_steps", max_steps, 0, None, integer=True)
     check_range("checkpoint_every", checkpoint_every, 0, None, integer=True)
+    if checkpoint_seconds is not None:
+        check_range("checkpoint_seconds", checkpoint_seconds, 0.0, None)
     check_range("block_steps", block_steps, 1, None, integer=True)
     if max_evaluations is not None:
         check_range("max_evaluations", max_evaluations, 1, None, integer=True)
@@ -1095,7 +1101,10 @@ def run(
             start = saved["step"]
             wall0 = history["wall_s"][-1] if history["wall_s"] else 0.0
 
+    last_save = [time.perf_counter()]
+
     def save(step: int) -> None:
+        last_save[0] = time.perf_counter()
         if ckpt is None:
             return
         extra = {} if checkpoint_extra is None else checkpoint_extra()
@@ -1122,13 +1131,18 @@ def run(
             block_start = state
             state, records = advance(state, limit)
             wall = wall0 + time.perf_counter() - t0
+            due = checkpoint_seconds is not None and (
+                time.perf_counter() - last_save[0] >= checkpoint_seconds
+            )
             for j, metrics in enumerate(records):
                 step += 1
                 stopped = metrics.pop("stopped")
                 record = {"step": step, **metrics, "wall_s": wall}
                 for k in _HISTORY_FIELDS:
                     history[k].append(record[k])
-                if checkpoint_every and step % checkpoint_every == 0:
+                if j + 1 == len(records) and (
+                    due or (checkpoint_every and step % checkpoint_every == 0)
+                ):
                     save(step)  # only ever a block's last step
                 if callback is not None and callback(step, state, record):
                     stop = "callback"

@@ -16,7 +16,8 @@ writes to its folder:
   ``feasible_strict``, evaluations, wall time and the reference energies (nominal, Table 5);
 - ``minima.json`` (multistart): the distinct local minima, best first;
 - ``checkpoint/checkpoint.npz``: one file with the optimizer state, history and the wall time
-  spent so far (saved every ``checkpoint_every`` steps and at the end, so a kill leaves a
+  spent so far (saved at the end of a block once ``checkpoint_seconds`` have passed since the
+  last save, every ``checkpoint_every`` steps if given, and at the end, so a kill leaves a
   consistent checkpoint); ``resume_dir`` continues from it, bit-identically to
   an uninterrupted run with the same seed (``wall_s`` adds up the parts).
 
@@ -113,6 +114,10 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
 CHECKPOINT = "checkpoint"
 # Steps per dispatch of every run (see base.DEFAULT_BLOCK_STEPS); --block-steps changes it.
 DEFAULT_BLOCK_STEPS = base.DEFAULT_BLOCK_STEPS
+# A kill loses at most this much work (and one block). By time, not steps: a GPU runs a step in
+# a millisecond or two and a save costs about 20 ms (the state read back, four files synced),
+# so the old save every 10 steps took half of a CMA-ES run's 1.6 s on an H200.
+DEFAULT_CHECKPOINT_SECONDS = 10.0
 HISTORY_COLUMNS = (
     "step",
     "best_energy_J",
@@ -256,7 +261,8 @@ def optimize(
     max_steps: int | None = None,
     out_dir: str | os.PathLike[str] | None = None,
     resume_dir: str | os.PathLike[str] | None = None,
-    checkpoint_every: int = 10,
+    checkpoint_every: int = 0,
+    checkpoint_seconds: float | None = DEFAULT_CHECKPOINT_SECONDS,
     block_steps: int = DEFAULT_BLOCK_STEPS,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -280,7 +286,9 @@ def optimize(
         out_dir: results folder (created; must not already hold a run).
         resume_dir: a folder written by an earlier, interrupted (or finished) run with the same
             configuration: continue it there.
-        checkpoint_every: save the optimizer state every this many steps (0: only at the end).
+        checkpoint_every: also save the optimizer state every this many steps (0: by time only).
+        checkpoint_seconds: save at the end of a block once this many seconds have passed since
+            the last save (None: only by ``checkpoint_every`` and at the end).
         block_steps: steps per dispatch to the device (:func:`baxter_jax.optim.run`; a block
             also ends at each checkpoint); the results do not depend on it.
         progress: show the progress bar on stderr (updated at the end of each block).
@@ -303,6 +311,12 @@ def optimize(
     if max_steps is not None:
         _check_int("max_steps", max_steps, 1)
     _check_int("checkpoint_every", checkpoint_every, 0)
+    if checkpoint_seconds is not None and not (
+        isinstance(checkpoint_seconds, (int, float)) and 0 <= checkpoint_seconds < math.inf
+    ):
+        raise ValueError(
+            f"checkpoint_seconds must be a number >= 0 or None, got {checkpoint_seconds!r}"
+        )
     _check_int("block_steps", block_steps, 1)
     options = dict(options or {})
     formulation = (
@@ -365,6 +379,7 @@ def optimize(
             max_steps,
             resume_dir is not None,
             checkpoint_every,
+            checkpoint_seconds,
             block_steps,
             progress,
             t_start,
@@ -403,6 +418,7 @@ def _optimize_in(
     max_steps: int | None,
     resuming: bool,
     checkpoint_every: int,
+    checkpoint_seconds: float | None,
     block_steps: int,
     progress: bool,
     t_start: float,
@@ -451,6 +467,7 @@ def _optimize_in(
         callback=callback,
         checkpoint_dir=ckpt,
         checkpoint_every=checkpoint_every,
+        checkpoint_seconds=checkpoint_seconds,
         checkpoint_extra=wall_so_far,
         block_steps=block_steps,
         max_evaluations=budget,

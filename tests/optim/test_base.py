@@ -287,3 +287,52 @@ def test_old_option_names_are_aliases() -> None:
         cmaes.Config.from_dict({"tolfun": 1e-3, "function_tolerance": 1e-4})
     with pytest.raises(ValueError, match=r"unknown .*\['tol'\]"):
         multistart.Config.from_dict({"tol": 1e-3})
+
+
+def test_checkpoints_by_time_land_on_block_ends_and_resume_bitwise(tmp_path: Path) -> None:
+    """checkpoint_seconds=0: a save at the end of every block (and only there); a run killed
+    after a block resumes from the last block end bit-identically to an uninterrupted run."""
+    mod, factory, cfg, total, _ = CASES["cmaes"]
+    problem, key = factory(), jax.random.PRNGKey(7)
+    full = run(mod, key, problem, cfg, max_steps=total)
+    saves = []
+    ckpt = tmp_path / "ckpt"
+    out = run(
+        mod,
+        key,
+        problem,
+        cfg,
+        max_steps=total,
+        checkpoint_dir=ckpt,
+        checkpoint_seconds=0.0,
+        block_steps=3,
+        on_checkpoint=lambda history: saves.append(history["step"][-1]),
+    )
+    n = len(out.history["step"])
+    blocks = list(range(3, n + 1, 3))
+    assert saves == blocks + ([n] if n % 3 else []) + [n]  # each block's end, then the final save
+    assert _leaves_equal(out.state, full.state)
+
+    def crash(step: int, state, record) -> None:
+        if step == 7:
+            raise Interrupt
+
+    killed = tmp_path / "killed"
+    with pytest.raises(Interrupt):
+        run(
+            mod,
+            key,
+            problem,
+            cfg,
+            max_steps=total,
+            callback=crash,
+            checkpoint_dir=killed,
+            checkpoint_seconds=0.0,
+            block_steps=3,
+        )
+    assert read_checkpoint(killed)["step"] == 6  # the block that ended at step 6
+    resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=killed)
+    assert _leaves_equal(resumed.state, full.state)
+    np.testing.assert_array_equal(resumed.history["best_f"], full.history["best_f"])
+    with pytest.raises(ValueError, match="checkpoint_seconds"):
+        run(mod, key, problem, cfg, max_steps=total, checkpoint_seconds=-1.0)
