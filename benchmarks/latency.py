@@ -98,6 +98,17 @@ def reproduce(args: argparse.Namespace) -> None:
             "energies_J": {
                 k: v["energy_J"] for k, v in sorted(results.get("optimize_runs", {}).items())
             },
+            # inside the stages: the optimize runs' own wall times (summed), the step-size
+            # settings' timed runs per preset, the experiment's closed loops, fit and figures
+            "optimize_runs_wall_s": round(
+                sum(v["wall_s"] for v in results.get("optimize_runs", {}).values()), 3
+            ),
+            "stepsize_rows_wall_s": {
+                p: round(sum(r["wall_s"] for r in v.get("rows", [])), 3)
+                for p, v in results.get("stepsize", {}).items()
+                if isinstance(v, dict)
+            },
+            "experiment_parts_wall_s": results.get("experiment", {}).get("wall_s"),
         },
         args.out,
     )

@@ -15,6 +15,7 @@ import functools
 import inspect
 import itertools
 import os
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -506,7 +507,8 @@ def experiment_stage(
     Every set under every controller (energy, tracking, saturation, collision at the default
     clearance), the clearance sweep under every controller, the nominal fit, and, with
     `figures` (e.g. `sim_figures.experiment_figures`), the figures and media in `out_dir`. Writes
-    `out_dir/experiment.json` and returns the same JSON-able record.
+    `out_dir/experiment.json` and returns the same JSON-able record; its ``wall_s`` has the
+    seconds of the closed loops, the fit and the figures.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -525,7 +527,9 @@ def experiment_stage(
     }
     keep = [ctrl == control.DEFAULT_CONTROLLER for _, ctrl in named]
     sweep_jobs = [job for js in sweeps.values() for job in js]
+    t0 = time.perf_counter()
     done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs))
+    wall_s = {"closed_loops": time.perf_counter() - t0}
     runs: dict[str, dict[str, Any]] = {name: {} for name in all_sets}
     default_runs: dict[str, tuple[dict[str, Any], Rollout]] = {}
     for (name, ctrl), (res, r) in zip(named, done[: len(jobs)], strict=True):
@@ -558,9 +562,14 @@ def experiment_stage(
         "shown_optimum": shown,
     }
     if with_fit:
+        t0 = time.perf_counter()
         record["nominal_fit"] = fit_nominal(dt=dt, task=task)
+        wall_s["nominal_fit"] = time.perf_counter() - t0
     if figures is not None and default_runs:
+        t0 = time.perf_counter()
         record["figures"] = figures(out, default_runs, shown)
+        wall_s["figures"] = time.perf_counter() - t0
+    record["wall_s"] = wall_s
     write_json_atomic(out / "experiment.json", mark_non_finite(record))
     return record
 
