@@ -370,3 +370,15 @@ def test_closed_loops_in_worker_processes_equal_the_same_loops_here(monkeypatch)
                 np.testing.assert_array_equal(a, h, err_msg=field.name)
     with pytest.raises(TypeError, match=r"unknown simulation keywords \['clearance'\]"):
         simulation.simulate_many([{"B": nominal[0], "C": nominal[1], "clearance": 0.1}])
+    # The model's energies are computed once per set and grid (here two sets on two grids), and
+    # are those of model_energy_J on each grid.
+    calls = []
+    real = simulation.model_energy_J
+    monkeypatch.setattr(
+        simulation, "model_energy_J", lambda *a: calls.append(a[2].n_samples) or real(*a)
+    )
+    again = simulation.simulate_many(jobs, keep, workers=1)
+    assert sorted(calls) == sorted([1201, 1201, 3001, 3001])
+    for (res, _), job in zip(again, jobs, strict=True):
+        assert res["model_energy_J"] == real(job["B"], job["C"], Task())
+        assert res["model_energy_step_grid_J"] == real(job["B"], job["C"], Task(n_samples=3001))

@@ -181,8 +181,18 @@ def simulate_many(
             loops = list(pool.map(_closed_loop_job, prepared, keep))
     else:
         loops = [_closed_loop_job(p, k) for p, k in zip(prepared, keep, strict=True)]
+    # The model's energies depend on the set, grid and arm only, not on the controller or the
+    # clearance: each distinct one is computed once (the sweeps repeat a set 18 times).
+    energies: dict[tuple[Any, ...], float] = {}
+
+    def energy(B: np.ndarray, C: np.ndarray, task: Task, arm: ArmParams | None) -> float:
+        key = (B.tobytes(), C.tobytes(), task, arm)
+        if key not in energies:
+            energies[key] = model_energy_J(B, C, task, arm)
+        return energies[key]
+
     return [
-        (_result(B, C, n_t, meas, **loop), r)
+        (_result(B, C, n_t, meas, energy=energy, **loop), r)
         for (B, C, loop), (r, meas, n_t) in zip(prepared, loops, strict=True)
     ]
 
@@ -224,14 +234,14 @@ def _closed_loop(
 
 def _result(
     B, C, n_t: int, meas: dict[str, Any], *, controller, dt, task, clearance_m, with_object,
-    hold_hz, gains, arm, reference_override,
+    hold_hz, gains, arm, reference_override, energy=model_energy_J,
 ) -> dict[str, Any]:  # fmt: skip
     """`simulate`'s record: the measurements beside the model's energies on both grids (the task's,
-    and the physics steps' n_t + 1 samples)."""
+    and the physics steps' n_t + 1 samples; ``energy(B, C, task, arm)`` computes them)."""
     del reference_override
-    model_J = model_energy_J(B, C, task, arm)
+    model_J = energy(B, C, task, arm)
     step_task = Task(task.start_deg, task.end_deg, task.t_final_s, n_t + 1)
-    model_step_J = model_energy_J(B, C, step_task, arm)
+    model_step_J = energy(B, C, step_task, arm)
     return {
         "controller": controller,
         "dt_s": dt,
