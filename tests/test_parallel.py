@@ -59,6 +59,11 @@ def test_the_number_of_workers_comes_from_the_environment(monkeypatch):
             ValueError, match=f"BAXTER_JAX_WORKERS must be a positive integer, got '{bad}'"
         ):
             parallel.default_workers()
+    monkeypatch.delenv("BAXTER_JAX_WORKERS")
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 16)
+    assert parallel.default_workers() == parallel.MAX_WORKERS == 8  # threads, stage processes
+    assert parallel.default_workers(limit=None) == 16  # the closed loops: every core
+    assert parallel.default_workers(limit=4) == 4
 
 
 def test_runs_side_by_side_equal_the_same_runs_one_at_a_time():

@@ -246,7 +246,7 @@ def rollout_c(
             obj_qpos[k] = d.qpos[params.N_JOINTS :]
         mujoco.mj_step(mj, d)
         if has_object:  # mj_step leaves the kinematics of the state at the step's start
-            gap[k] = scene.hand_object_gap_m(mj, d)
+            gap[k] = scene.hand_object_gap_m(mj, d, geoms=(hand, obj))
         for i in range(d.ncon):  # the contacts of step k, detected at its start
             pair = d.contact.geom[i]
             if hand in pair and obj in pair:

@@ -126,11 +126,18 @@ def _serialize(root: ET.Element) -> str:
     return header + "\n" + ET.tostring(root, encoding="unicode") + "\n"
 
 
-def hand_object_gap_m(m: mujoco.MjModel, d: mujoco.MjData, distmax: float = 1.0) -> float:
-    """Signed distance (m) between the hand box and the cube in the state of `d` (kinematics done)."""
-    return float(
-        mujoco.mj_geomDistance(m, d, m.geom(HAND_GEOM).id, m.geom(OBJECT_GEOM).id, distmax, None)
-    )
+def hand_object_gap_m(
+    m: mujoco.MjModel,
+    d: mujoco.MjData,
+    distmax: float = 1.0,
+    geoms: tuple[int, int] | None = None,
+) -> float:
+    """Signed distance (m) between the hand box and the cube in the state of `d` (kinematics done).
+
+    ``geoms``: their geom ids (hand, cube), where a loop calls this every step (the name lookups
+    cost about as much as the distance)."""
+    hand, cube = geoms if geoms is not None else (m.geom(HAND_GEOM).id, m.geom(OBJECT_GEOM).id)
+    return float(mujoco.mj_geomDistance(m, d, hand, cube, distmax, None))
 
 
 def object_center(clearance_m: float, arm: ArmParams | None = None) -> np.ndarray:

@@ -146,8 +146,8 @@ def simulate_many(
 ) -> list[tuple[dict[str, Any], Rollout | None]]:
     """`simulate_rollout(**job)` for every job (``B``, ``C`` and `simulate_rollout`'s keywords).
 
-    The closed loops run side by side in up to ``workers`` processes (default
-    :func:`baxter_jax.util.parallel.default_workers`; spawned, JAX on their CPU; only where the
+    The closed loops run side by side in up to ``workers`` processes (default every core, or
+    ``BAXTER_JAX_WORKERS``: :func:`baxter_jax.util.parallel.default_workers`; spawned, JAX on their CPU; only where the
     jobs have :data:`PARALLEL_MIN_STEPS` physics steps in all), the model energies here. Each
     loop is the same C MuJoCo arithmetic in any process, so results do not depend on
     ``workers``. ``keep_rollouts[i]`` False returns None for job i's rollout (not sent back).
@@ -167,7 +167,7 @@ def simulate_many(
         loop["task"] = loop["task"] or Task()
         control.check_controller(loop["controller"])
         prepared.append((B, C, loop))
-    workers = default_workers() if workers is None else workers
+    workers = default_workers(limit=None) if workers is None else workers
     steps = sum(control.n_steps(loop["task"].t_final_s, loop["dt"]) for *_, loop in prepared)
     if workers > 1 and len(prepared) > 1 and steps >= PARALLEL_MIN_STEPS:
         import multiprocessing

@@ -26,8 +26,9 @@ R = TypeVar("R")
 MAX_WORKERS = 8
 
 
-def default_workers() -> int:
-    """``BAXTER_JAX_WORKERS`` if set (a positive integer), else the host's cores up to 8."""
+def default_workers(limit: int | None = MAX_WORKERS) -> int:
+    """``BAXTER_JAX_WORKERS`` if set (a positive integer), else the host's cores up to ``limit``
+    (None: every core; the experiment's closed loops, one C MuJoCo loop per process)."""
     text = os.environ.get("BAXTER_JAX_WORKERS", "").strip()
     if text:
         try:
@@ -37,7 +38,8 @@ def default_workers() -> int:
         if value < 1:
             raise ValueError(f"BAXTER_JAX_WORKERS must be a positive integer, got {text!r}")
         return value
-    return max(1, min(MAX_WORKERS, os.cpu_count() or 1))
+    cores = os.cpu_count() or 1
+    return max(1, cores if limit is None else min(limit, cores))
 
 
 def run_grouped(
