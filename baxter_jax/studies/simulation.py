@@ -143,6 +143,7 @@ def simulate_many(
     jobs: Sequence[Mapping[str, Any]],
     keep_rollouts: Sequence[bool] | None = None,
     workers: int | None = None,
+    timings: dict[str, Any] | None = None,
 ) -> list[tuple[dict[str, Any], Rollout | None]]:
     """`simulate_rollout(**job)` for every job (``B``, ``C`` and `simulate_rollout`'s keywords).
 
@@ -151,6 +152,9 @@ def simulate_many(
     jobs have :data:`PARALLEL_MIN_STEPS` physics steps in all), the model energies here. Each
     loop is the same C MuJoCo arithmetic in any process, so results do not depend on
     ``workers``. ``keep_rollouts[i]`` False returns None for job i's rollout (not sent back).
+    ``timings``, if given, receives the processes used, the seconds of the closed loops
+    themselves summed over the jobs (``loops_s``), of the whole pool (``pool_s``: process starts
+    and imports too) and of the model energies here (``energies_s``).
     """
     from baxter_jax.util.parallel import default_workers
 
@@ -168,6 +172,7 @@ def simulate_many(
         control.check_controller(loop["controller"])
         prepared.append((B, C, loop))
     workers = default_workers(limit=None) if workers is None else workers
+    t0 = time.perf_counter()
     steps = sum(control.n_steps(loop["task"].t_final_s, loop["dt"]) for *_, loop in prepared)
     if workers > 1 and len(prepared) > 1 and steps >= PARALLEL_MIN_STEPS:
         import multiprocessing
@@ -179,8 +184,11 @@ def simulate_many(
             initializer=_cpu_only,
         ) as pool:
             loops = list(pool.map(_closed_loop_job, prepared, keep))
+        used = min(workers, len(prepared))
     else:
         loops = [_closed_loop_job(p, k) for p, k in zip(prepared, keep, strict=True)]
+        used = 1
+    pool_s = time.perf_counter() - t0
     # The model's energies depend on the set, grid and arm only, not on the controller or the
     # clearance: each distinct one is computed once (the sweeps repeat a set 18 times).
     energies: dict[tuple[Any, ...], float] = {}
@@ -191,10 +199,18 @@ def simulate_many(
             energies[key] = model_energy_J(B, C, task, arm)
         return energies[key]
 
-    return [
+    out = [
         (_result(B, C, n_t, meas, energy=energy, **loop), r)
-        for (B, C, loop), (r, meas, n_t) in zip(prepared, loops, strict=True)
+        for (B, C, loop), (r, meas, n_t, _) in zip(prepared, loops, strict=True)
     ]
+    if timings is not None:
+        timings.update(
+            processes=used,
+            loops_s=sum(seconds for *_, seconds in loops),
+            pool_s=pool_s,
+            energies_s=time.perf_counter() - t0 - pool_s,
+        )
+    return out
 
 
 def _cpu_only() -> None:
@@ -204,10 +220,11 @@ def _cpu_only() -> None:
 
 def _closed_loop_job(
     prepared: tuple[np.ndarray, np.ndarray, dict[str, Any]], keep: bool
-) -> tuple[Rollout | None, dict[str, Any], int]:
+) -> tuple[Rollout | None, dict[str, Any], int, float]:
     B, C, loop = prepared
+    t0 = time.perf_counter()
     r, meas = _closed_loop(B, C, **loop)
-    return (r if keep else None), meas, r.t_s.size
+    return (r if keep else None), meas, r.t_s.size, time.perf_counter() - t0
 
 
 def _closed_loop(
@@ -518,7 +535,8 @@ def experiment_stage(
     clearance), the clearance sweep under every controller, the nominal fit, and, with
     `figures` (e.g. `sim_figures.experiment_figures`), the figures and media in `out_dir`. Writes
     `out_dir/experiment.json` and returns the same JSON-able record; its ``wall_s`` has the
-    seconds of the closed loops, the fit and the figures.
+    seconds of the closed loops (and ``closed_loop_pool``: `simulate_many`'s ``timings``), the
+    fit and the figures.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -538,8 +556,9 @@ def experiment_stage(
     keep = [ctrl == control.DEFAULT_CONTROLLER for _, ctrl in named]
     sweep_jobs = [job for js in sweeps.values() for job in js]
     t0 = time.perf_counter()
-    done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs))
-    wall_s = {"closed_loops": time.perf_counter() - t0}
+    pool: dict[str, Any] = {}
+    done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs), timings=pool)
+    wall_s = {"closed_loops": time.perf_counter() - t0, "closed_loop_pool": pool}
     runs: dict[str, dict[str, Any]] = {name: {} for name in all_sets}
     default_runs: dict[str, tuple[dict[str, Any], Rollout]] = {}
     for (name, ctrl), (res, r) in zip(named, done[: len(jobs)], strict=True):
