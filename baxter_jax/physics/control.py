@@ -136,14 +136,17 @@ class InverseDynamics:
     def __init__(self, arm: ArmParams | None = None) -> None:
         self.model = model.mj_model(arm)
         self.data = mujoco.MjData(self.model)
+        d = self.data  # its arrays, bound once: a closed loop calls this every step
+        self._io = d.qpos, d.qvel, d.qacc, d.qfrc_inverse
 
     def __call__(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """tau (7,) in N m of q (rad), qd (rad/s), qdd (rad/s^2), (7,) each."""
-        self.data.qpos[:] = q
-        self.data.qvel[:] = qd
-        self.data.qacc[:] = qdd
+        qpos, qvel, qacc, tau = self._io
+        qpos[:] = q
+        qvel[:] = qd
+        qacc[:] = qdd
         mujoco.mj_inverse(self.model, self.data)
-        return self.data.qfrc_inverse.copy()
+        return tau.copy()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,9 +232,15 @@ def rollout_c(
     force = np.zeros(n)
     gap = np.empty(n) if has_object else None
     wrench = np.zeros(6)
+    # The loop is Python around C calls: MjData's arrays are bound once (views of its buffers),
+    # so a step costs the physics and the controller's arithmetic, not attribute lookups.
+    nj = params.N_JOINTS
+    qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
+    arm_q, arm_qd = qpos[:nj], qvel[:nj]
+    obj_q = qpos[nj:]
     for k in range(n):
-        q[k] = d.qpos[: params.N_JOINTS]
-        qd[k] = d.qvel[: params.N_JOINTS]
+        q[k] = arm_q
+        qd[k] = arm_qd
         if controller == "pd-gravity":
             tau_model = inverse(q[k], zeros, zeros)
         elif controller == "pd-feedforward":
@@ -241,21 +250,23 @@ def rollout_c(
         tau[k], sat[k] = control_torque(
             controller, q[k], qd[k], q_ref[k], qd_ref[k], kp, kd, tau_model, limit
         )
-        d.ctrl[:] = tau[k]
+        ctrl[:] = tau[k]
         if has_object:
-            obj_qpos[k] = d.qpos[params.N_JOINTS :]
+            obj_qpos[k] = obj_q
         mujoco.mj_step(mj, d)
         if has_object:  # mj_step leaves the kinematics of the state at the step's start
             gap[k] = scene.hand_object_gap_m(mj, d, geoms=(hand, obj))
-        for i in range(d.ncon):  # the contacts of step k, detected at its start
-            pair = d.contact.geom[i]
-            if hand in pair and obj in pair:
-                mujoco.mj_contactForce(mj, d, i, wrench)
-                force[k] += wrench[0]
-    q[n] = d.qpos[: params.N_JOINTS]
-    qd[n] = d.qvel[: params.N_JOINTS]
+        if d.ncon:  # the contacts of step k, detected at its start
+            pairs = d.contact.geom
+            for i in range(pairs.shape[0]):
+                g0, g1 = pairs[i]
+                if (g0 == hand and g1 == obj) or (g0 == obj and g1 == hand):
+                    mujoco.mj_contactForce(mj, d, i, wrench)
+                    force[k] += wrench[0]
+    q[n] = arm_q
+    qd[n] = arm_qd
     if has_object:
-        obj_qpos[n] = d.qpos[params.N_JOINTS :]
+        obj_qpos[n] = obj_q
     return Rollout(dt, t[:-1], q, qd, q_ref, qd_ref, qdd_ref, tau, sat, obj_qpos, force, gap)
 
 
