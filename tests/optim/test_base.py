@@ -124,8 +124,9 @@ class Interrupt(Exception):
     pass
 
 
-def _killed_run(mod, key, problem, cfg, total: int, cut: int, ckpt: Path) -> Path:
-    """A run that checkpoints every 2 steps into ``ckpt`` and is killed at step ``cut``."""
+def _killed_run(mod, key, problem, cfg, total: int, cut: int, ckpt: Path, **saves) -> Path:
+    """A run that checkpoints into ``ckpt`` (every 2 steps, or as ``saves`` say) and is killed
+    at step ``cut``."""
 
     def crash(step: int, state, record) -> None:
         if step == cut:
@@ -140,7 +141,7 @@ def _killed_run(mod, key, problem, cfg, total: int, cut: int, ckpt: Path) -> Pat
             max_steps=total,
             callback=crash,
             checkpoint_dir=ckpt,
-            checkpoint_every=2,
+            **(saves or {"checkpoint_every": 2}),
         )
     return ckpt
 
@@ -313,23 +314,9 @@ def test_checkpoints_by_time_land_on_block_ends_and_resume_bitwise(tmp_path: Pat
     assert saves == blocks + ([n] if n % 3 else []) + [n]  # each block's end, then the final save
     assert _leaves_equal(out.state, full.state)
 
-    def crash(step: int, state, record) -> None:
-        if step == 7:
-            raise Interrupt
-
-    killed = tmp_path / "killed"
-    with pytest.raises(Interrupt):
-        run(
-            mod,
-            key,
-            problem,
-            cfg,
-            max_steps=total,
-            callback=crash,
-            checkpoint_dir=killed,
-            checkpoint_seconds=0.0,
-            block_steps=3,
-        )
+    killed = _killed_run(
+        mod, key, problem, cfg, total, 7, tmp_path / "killed", checkpoint_seconds=0.0, block_steps=3
+    )
     assert read_checkpoint(killed)["step"] == 6  # the block that ended at step 6
     resumed = run(mod, key, problem, cfg, max_steps=total, checkpoint_dir=killed)
     assert _leaves_equal(resumed.state, full.state)
