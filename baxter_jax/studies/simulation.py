@@ -148,8 +148,9 @@ def simulate_many(
     """`simulate_rollout(**job)` for every job (``B``, ``C`` and `simulate_rollout`'s keywords).
 
     The closed loops run side by side in up to ``workers`` processes (default every core, or
-    ``BAXTER_JAX_WORKERS``: :func:`baxter_jax.util.parallel.default_workers`; spawned, JAX on their CPU; only where the
-    jobs have :data:`PARALLEL_MIN_STEPS` physics steps in all), the model energies here. Each
+    ``BAXTER_JAX_WORKERS``: :func:`baxter_jax.util.parallel.default_workers`; spawned, JAX on
+    their CPU; only where the jobs have :data:`PARALLEL_MIN_STEPS` physics steps in all), the
+    model energies here. Each
     loop is the same C MuJoCo arithmetic in any process, so results do not depend on
     ``workers``. ``keep_rollouts[i]`` False returns None for job i's rollout (not sent back).
     ``timings``, if given, receives the processes used, the seconds of the closed loops
