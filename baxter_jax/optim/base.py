@@ -1101,10 +1101,11 @@ def run(
             start = saved["step"]
             wall0 = history["wall_s"][-1] if history["wall_s"] else 0.0
 
-    last_save = [time.perf_counter()]
+    last_save = time.perf_counter()
 
     def save(step: int) -> None:
-        last_save[0] = time.perf_counter()
+        nonlocal last_save
+        last_save = time.perf_counter()
         if ckpt is None:
             return
         extra = {} if checkpoint_extra is None else checkpoint_extra()
@@ -1132,7 +1133,7 @@ def run(
             state, records = advance(state, limit)
             wall = wall0 + time.perf_counter() - t0
             due = checkpoint_seconds is not None and (
-                time.perf_counter() - last_save[0] >= checkpoint_seconds
+                time.perf_counter() - last_save >= checkpoint_seconds
             )
             for j, metrics in enumerate(records):
                 step += 1

@@ -311,12 +311,8 @@ def optimize(
     if max_steps is not None:
         _check_int("max_steps", max_steps, 1)
     _check_int("checkpoint_every", checkpoint_every, 0)
-    if checkpoint_seconds is not None and not (
-        isinstance(checkpoint_seconds, (int, float)) and 0 <= checkpoint_seconds < math.inf
-    ):
-        raise ValueError(
-            f"checkpoint_seconds must be a number >= 0 or None, got {checkpoint_seconds!r}"
-        )
+    if checkpoint_seconds is not None:
+        base.check_range("checkpoint_seconds", checkpoint_seconds, 0.0, None)
     _check_int("block_steps", block_steps, 1)
     options = dict(options or {})
     formulation = (

@@ -150,9 +150,8 @@ def simulate_many(
     The closed loops run side by side in up to ``workers`` processes (default every core, or
     ``BAXTER_JAX_WORKERS``: :func:`baxter_jax.util.parallel.default_workers`; spawned, JAX on
     their CPU; only where the jobs have :data:`PARALLEL_MIN_STEPS` physics steps in all), the
-    model energies here. Each
-    loop is the same C MuJoCo arithmetic in any process, so results do not depend on
-    ``workers``. ``keep_rollouts[i]`` False returns None for job i's rollout (not sent back).
+    model energies here. Each loop is the same C MuJoCo arithmetic in any process, so results
+    do not depend on ``workers``. ``keep_rollouts[i]`` False returns None for job i's rollout (not sent back).
     ``timings``, if given, receives the processes used, the seconds of the closed loops
     themselves summed over the jobs (``loops_s``), of the whole pool (``pool_s``: process starts
     and imports too) and of the model energies here (``energies_s``).
@@ -557,9 +556,9 @@ def experiment_stage(
     keep = [ctrl == control.DEFAULT_CONTROLLER for _, ctrl in named]
     sweep_jobs = [job for js in sweeps.values() for job in js]
     t0 = time.perf_counter()
-    pool: dict[str, Any] = {}
-    done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs), timings=pool)
-    wall_s = {"closed_loops": time.perf_counter() - t0, "closed_loop_pool": pool}
+    loop_timings: dict[str, Any] = {}
+    done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs), timings=loop_timings)
+    wall_s = {"closed_loops": time.perf_counter() - t0, "closed_loop_pool": loop_timings}
     runs: dict[str, dict[str, Any]] = {name: {} for name in all_sets}
     default_runs: dict[str, tuple[dict[str, Any], Rollout]] = {}
     for (name, ctrl), (res, r) in zip(named, done[: len(jobs)], strict=True):
