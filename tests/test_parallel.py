@@ -90,3 +90,44 @@ def test_runs_side_by_side_equal_the_same_runs_one_at_a_time():
         np.testing.assert_array_equal(a["B"], b["B"])
         np.testing.assert_array_equal(a["C"], b["C"])
         assert a["evaluations"] == b["evaluations"]
+
+
+def _pid_of(item):
+    import os
+
+    group, i = item
+    if group == "bad":
+        raise RuntimeError(f"item {item} failed")
+    return group, i, os.getpid()
+
+
+def test_groups_in_processes_keep_order_and_a_process_per_group():
+    items = [("a", 0), ("b", 0), ("a", 1), ("c", 0), ("b", 1), ("a", 2)]
+    seen = []
+    out = parallel.run_grouped_in_processes(
+        items, lambda it: it[0], _pid_of, workers=3, on_result=lambda i, r: seen.append((i, r))
+    )
+    assert [r[:2] for r in out] == items  # the items' order
+    pids = {group: {pid for g, _, pid in out if g == group} for group in "abc"}
+    assert all(len(p) == 1 for p in pids.values())  # a group in one process
+    import os
+
+    assert os.getpid() not in set().union(*pids.values())
+    # on_result sees every item once, a group's items in their order
+    assert sorted(i for i, _ in seen) == list(range(len(items)))
+    for group in "abc":
+        assert [r[1] for _, r in seen if r[0] == group] == sorted(
+            r[1] for _, r in seen if r[0] == group
+        )
+    with pytest.raises(RuntimeError, match=r"item \('bad', 0\) failed"):
+        parallel.run_grouped_in_processes([("a", 0), ("bad", 0)], lambda it: it[0], _pid_of, 2)
+
+
+def test_processes_pay_on_an_accelerator_or_when_told(monkeypatch):
+    monkeypatch.delenv("BAXTER_JAX_PROCESSES", raising=False)
+    assert parallel.processes_pay() is False  # the CPU: threads
+    monkeypatch.setenv("BAXTER_JAX_PROCESSES", "1")
+    assert parallel.processes_pay() is True
+    monkeypatch.setenv("BAXTER_JAX_PROCESSES", "yes")
+    with pytest.raises(ValueError, match="BAXTER_JAX_PROCESSES must be 0 or 1, got 'yes'"):
+        parallel.processes_pay()

@@ -370,3 +370,48 @@ def _ours_parameters() -> dict:
     from baxter_jax.physics.parametric import ModelParams
 
     return ModelParams.default().to_dict()
+
+
+@pytest.mark.parametrize("stage", ["optimize", "stepsize"])
+def test_stage_in_processes_equals_threads(stage, tmp_path, monkeypatch):
+    """A stage's runs in worker processes (as on a GPU: a process per preset and method, or per
+    preset) give bitwise the results of the same runs in threads, and their compilations are
+    counted here."""
+    from baxter_jax.util.compilation import count_compilations
+
+    config = ex.from_dict(
+        {
+            **TINY,
+            "optimize": {**TINY["optimize"], "methods": ["ga", "cmaes"], "seeds": [0, 1]},
+            "stepsize": {**TINY["stepsize"], "presets": ["paper", "strict"]},
+        }
+    )
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "2")
+    runs = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("BAXTER_JAX_PROCESSES", flag)
+        run = reproduce._Run(config, tmp_path / flag, {}, progress=False)
+        with count_compilations() as compiled:
+            reproduce.STAGE_FUNCTIONS[stage](run)
+        runs[flag] = run.results["optimize_runs" if stage == "optimize" else "stepsize"]
+        assert compiled.count + compiled.cache_hits > 0
+    if stage == "optimize":
+        assert list(runs["0"]) == list(runs["1"]) == [
+            "strict/ga/seed0",
+            "strict/ga/seed1",
+            "strict/cmaes/seed0",
+            "strict/cmaes/seed1",
+        ]
+        fields = ("energy_J", "B", "C", "evaluations", "objective_J", "folder")
+        pairs = [(a, runs["1"][key]) for key, a in runs["0"].items()]
+    else:
+        assert list(runs["0"]) == list(runs["1"]) == ["paper", "strict"]
+        fields = ("label", "step", "iterations_total", "evaluations", "best_energy_J")
+        pairs = [
+            (a, b)
+            for preset in runs["0"]
+            for a, b in zip(runs["0"][preset]["rows"], runs["1"][preset]["rows"], strict=True)
+        ]
+    for a, b in pairs:
+        for field in fields:
+            assert a[field] == b[field], field
