@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from baxter_jax import box_bounds
-from baxter_jax.physics import control, scene
+from baxter_jax.physics import closed_loop, control, scene
 from baxter_jax.studies import simulation
 from baxter_jax.util.info import record_name, run_info
 
@@ -96,7 +96,7 @@ def main() -> None:
         n_check = min(n, 4)
         c_energy = np.array(
             [
-                simulation.measurements(
+                closed_loop.measurements(
                     control.rollout_c(mj, b, c, controller=args.controller, t_final_s=args.t_final)
                 )["measured_energy_J"]
                 for b, c in zip(Bn[:n_check], Cn[:n_check])

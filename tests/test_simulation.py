@@ -23,7 +23,7 @@ from conftest import rel_err
 from baxter_jax import cli, params
 from baxter_jax.cli.common import EXIT_USAGE
 from baxter_jax.energy import Evaluator, Task
-from baxter_jax.physics import control, model, scene
+from baxter_jax.physics import closed_loop, control, model, scene
 from baxter_jax.studies import simulation
 from baxter_jax.util.io import mark_non_finite, write_json_atomic
 
@@ -180,7 +180,7 @@ def test_object_displaced_only_when_the_hand_is_driven_through_it(scene_mj, dist
         t_final_s=tf,
         reference_override=ref,
     )
-    col = simulation.measurements(r)["collision"]
+    col = closed_loop.measurements(r)["collision"]
     h = params.OBJECT_HALF_SIZE_M
     if hits:
         assert col["first_contact_s"] is not None and col["peak_contact_force_N"] > 0

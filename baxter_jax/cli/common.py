@@ -10,7 +10,6 @@ from collections.abc import Callable
 from typing import Any
 
 from baxter_jax import params
-from baxter_jax.physics.dynamics import BACKENDS
 
 EXIT_USAGE = 2
 
@@ -95,6 +94,10 @@ def add_device_options(parser: argparse.ArgumentParser) -> None:
 
 def add_model_options(parser: argparse.ArgumentParser) -> None:
     """The model and task options: backend, t_f, samples, spring, energy measure."""
+    # here, not at the top: importing the CLI (as a spawned worker process does, for its main
+    # module) must not import JAX
+    from baxter_jax.physics.dynamics import BACKENDS
+
     parser.add_argument(
         "--backend",
         choices=BACKENDS,

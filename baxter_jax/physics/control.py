@@ -1,13 +1,10 @@
-"""Baxter's joint PD loop in closed loop with MuJoCo: control laws, a C MuJoCo and a batched MJX rollout.
+"""Baxter's joint PD loop in closed loop with MuJoCo: the S-curve reference, a C MuJoCo and a batched MJX rollout.
 
-Control laws (pure array functions: numpy in, numpy out; jax in, jax out), S0 ... W2:
-- `pd`:             tau = Kp (q_ref - q) + Kd (qd_ref - qd)
-- `pd-gravity`:     pd + g(q), the holding torque at the measured q (inverse dynamics at zero velocity
-                    and acceleration: gravity minus the spring's help); Baxter's own default
-- `pd-feedforward`: pd + the inverse-dynamics torque of the reference (q_ref, qd_ref, qdd_ref)
-then saturated at the torque limits. The inverse dynamics is the project's model everywhere: in the C
-loop `mujoco.mj_inverse` on the contact-free arm model (`model.mj_model`), in the MJX rollout the
-`rnea` backend (`dynamics.torque_fn`), which equals it to 1e-12 (tests/test_dynamics.py).
+The control laws, the C loop and its measurements are :mod:`baxter_jax.physics.closed_loop`'s
+(which needs no JAX); their names are re-exported here. The inverse dynamics is the project's
+model everywhere: in the C loop `mujoco.mj_inverse` on the contact-free arm model
+(`model.mj_model`), in the MJX rollout the `rnea` backend (`dynamics.torque_fn`), which equals it
+to 1e-12 (tests/test_dynamics.py).
 
 Both rollouts: physics step dt (1 ms), MuJoCo's Euler integrator, the reference evaluated at every
 step (or held at `hold_hz`), start at rest at q_ref(0), N = t_f / dt steps. Step k applies tau_k,
@@ -17,9 +14,7 @@ computed from the state (q_k, qd_k) at its start, and the energy is sum_k sum_i 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
-import math
 
 import jax
 import jax.numpy as jnp
@@ -31,87 +26,40 @@ with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a Warp notice to s
 
 from baxter_jax import params
 from baxter_jax.params import ArmParams
-from baxter_jax.physics import model, scene, trajectory
+from baxter_jax.physics import closed_loop, scene, trajectory
+from baxter_jax.physics.closed_loop import (
+    CONTROLLERS,
+    DEFAULT_CONTROLLER,
+    Gains,
+    InverseDynamics,
+    Rollout,
+    check_controller,
+    control_torque,
+    hold_steps,
+    n_steps,
+    pd_torque,
+    saturate,
+)
 from baxter_jax.physics.dynamics import torque_fn
 
-Arr = np.ndarray | jax.Array  # the laws take and return either kind
-CONTROLLERS = ("pd", "pd-gravity", "pd-feedforward")
-DEFAULT_CONTROLLER = "pd-gravity"
-
-
-@dataclasses.dataclass(frozen=True)
-class Gains:
-    """Joint PD gains: kp in N m/rad, kd in N m s/rad, (7,) each (default: baxter_simulator's)."""
-
-    kp: tuple[float, ...] = params.PD_KP_NM_RAD
-    kd: tuple[float, ...] = params.PD_KD_NM_S_RAD
-
-    def __post_init__(self) -> None:
-        for name in ("kp", "kd"):
-            values = tuple(float(v) for v in getattr(self, name))
-            if len(values) != params.N_JOINTS or not all(
-                math.isfinite(v) and v >= 0 for v in values
-            ):
-                raise ValueError(f"Gains.{name} needs 7 finite values >= 0, got {values}")
-            object.__setattr__(self, name, values)
-
-
-def check_controller(controller: str) -> None:
-    """Raise for an unknown controller mode."""
-    if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; expected one of {CONTROLLERS}")
-
-
-def pd_torque(q: Arr, qd: Arr, q_ref: Arr, qd_ref: Arr, kp: Arr, kd: Arr) -> Arr:
-    """PD torque (N m), (..., 7): Kp (q_ref - q) + Kd (qd_ref - qd); angles in rad, rates in rad/s."""
-    return kp * (q_ref - q) + kd * (qd_ref - qd)
-
-
-def saturate(tau: Arr, limit: Arr) -> tuple[Arr, Arr]:
-    """Torques clipped to +-limit and the mask of clipped entries, both (..., 7)."""
-    return tau.clip(-limit, limit), abs(tau) > limit
-
-
-def control_torque(
-    controller: str,
-    q: Arr,
-    qd: Arr,
-    q_ref: Arr,
-    qd_ref: Arr,
-    kp: Arr,
-    kd: Arr,
-    model_torque: Arr,
-    limit: Arr,
-) -> tuple[Arr, Arr]:
-    """Applied torque (N m) and saturation mask, (..., 7), of one controller mode.
-
-    model_torque: g(q) for `pd-gravity`, the reference's inverse dynamics for `pd-feedforward`;
-    not used by `pd`.
-    """
-    tau = pd_torque(q, qd, q_ref, qd_ref, kp, kd)
-    if controller != "pd":
-        tau = tau + model_torque
-    return saturate(tau, limit)
-
-
-def hold_steps(dt: float, hold_hz: float | None) -> int:
-    """Physics steps per reference sample: 1 (every step) or 1 / (hold_hz dt), which must be whole."""
-    if hold_hz is None:
-        return 1
-    ratio = 1.0 / (hold_hz * dt)
-    if not (math.isfinite(ratio) and ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
-        raise ValueError(
-            f"hold_hz = {hold_hz} Hz must divide the physics rate 1/dt = {1 / dt:g} Hz into whole steps"
-        )
-    return round(ratio)
-
-
-def n_steps(t_final_s: float, dt: float) -> int:
-    """Physics steps N of a run: t_f / dt, which must be whole."""
-    ratio = t_final_s / dt
-    if not (dt > 0 and abs(ratio - round(ratio)) < 1e-9 * max(1.0, ratio)):
-        raise ValueError(f"dt = {dt} s must divide t_f = {t_final_s} s into whole steps")
-    return round(ratio)
+__all__ = [
+    "CONTROLLERS",
+    "DEFAULT_CONTROLLER",
+    "Gains",
+    "InverseDynamics",
+    "MjxRollout",
+    "Rollout",
+    "check_controller",
+    "control_torque",
+    "hold_steps",
+    "loop_references",
+    "n_steps",
+    "pd_torque",
+    "reference",
+    "rollout_c",
+    "saturate",
+    "step_references",
+]
 
 
 def reference(B, C, t_s, start_deg, end_deg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -128,50 +76,6 @@ def reference(B, C, t_s, start_deg, end_deg) -> tuple[np.ndarray, np.ndarray, np
             jnp.asarray(end_deg, jnp.float64),
         )
         return tuple(np.asarray(x, np.float64) for x in out)
-
-
-class InverseDynamics:
-    """The model's inverse dynamics for single states in C MuJoCo (mj_inverse, contact-free arm)."""
-
-    def __init__(self, arm: ArmParams | None = None) -> None:
-        self.model = model.mj_model(arm)
-        self.data = mujoco.MjData(self.model)
-        d = self.data  # its arrays, bound once: a closed loop calls this every step
-        self._io = d.qpos, d.qvel, d.qacc, d.qfrc_inverse
-
-    def __call__(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
-        """tau (7,) in N m of q (rad), qd (rad/s), qdd (rad/s^2), (7,) each."""
-        qpos, qvel, qacc, tau = self._io
-        qpos[:] = q
-        qvel[:] = qd
-        qacc[:] = qdd
-        mujoco.mj_inverse(self.model, self.data)
-        return tau.copy()
-
-
-@dataclasses.dataclass(frozen=True)
-class Rollout:
-    """Per-step record of a C MuJoCo run; N steps, the state at the start of each (plus the end).
-
-    t_s (N,); q_rad, qd_rad_s (N + 1, 7) (row N: the state at t_f); q_ref_rad, qd_ref_rad_s,
-    qdd_ref_rad_s2 (N + 1, 7), the reference as sent (held, if so); tau_Nm (N, 7) applied;
-    saturated (N, 7) bool; object_qpos (N + 1, 7) or None; contact_force_N (N,) the normal force of
-    the hand-object contact in step k (0: none); hand_gap_m (N,) the hand-cube distance at the start
-    of step k (negative: penetration) or None without the object.
-    """
-
-    dt: float
-    t_s: np.ndarray
-    q_rad: np.ndarray
-    qd_rad_s: np.ndarray
-    q_ref_rad: np.ndarray
-    qd_ref_rad_s: np.ndarray
-    qdd_ref_rad_s2: np.ndarray
-    tau_Nm: np.ndarray
-    saturated: np.ndarray
-    object_qpos: np.ndarray | None
-    contact_force_N: np.ndarray
-    hand_gap_m: np.ndarray | None
 
 
 def step_references(
@@ -205,69 +109,33 @@ def rollout_c(
     B, C: (7,). `reference_override`: q, qd, qdd (N + 1, 7) to send instead of the S-curve (a planted
     or rate-limited target). The object (if the scene has one) starts at rest where the scene puts it.
     """
-    check_controller(controller)
-    gains = gains or Gains()
     dt = float(mj.opt.timestep)
+    t, q_ref, qd_ref, qdd_ref = loop_references(
+        B, C, start_deg, end_deg, t_final_s, dt, hold_hz, reference_override
+    )
+    return closed_loop.run(
+        mj, t, q_ref, qd_ref, qdd_ref, controller=controller, gains=gains or Gains(), arm=arm
+    )
+
+
+def loop_references(
+    B,
+    C,
+    start_deg,
+    end_deg,
+    t_final_s: float,
+    dt: float,
+    hold_hz: float | None,
+    reference_override: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What a closed loop sends: the step times (N + 1,) and q, qd, qdd (N + 1, 7), float64 — the
+    S-curve of :func:`step_references`, or `reference_override` (checked against the steps)."""
     t, q_ref, qd_ref, qdd_ref = step_references(B, C, start_deg, end_deg, t_final_s, dt, hold_hz)
     if reference_override is not None:
         q_ref, qd_ref, qdd_ref = (np.asarray(x, np.float64) for x in reference_override)
         if q_ref.shape != t.shape + (params.N_JOINTS,):
             raise ValueError(f"reference_override needs ({t.size}, 7) arrays, got {q_ref.shape}")
-    n = t.size - 1
-    inverse = InverseDynamics(arm)
-    kp, kd = np.asarray(gains.kp), np.asarray(gains.kd)
-    limit = np.asarray(params.TORQUE_LIMIT_NM)
-    zeros = np.zeros(params.N_JOINTS)
-    has_object = mj.nbody > params.N_JOINTS + 1
-    d = mujoco.MjData(mj)
-    d.qpos[: params.N_JOINTS] = q_ref[0]
-    mujoco.mj_forward(mj, d)
-    hand = mj.geom(scene.HAND_GEOM).id
-    obj = mj.geom(scene.OBJECT_GEOM).id if has_object else -1
-    q = np.empty((n + 1, params.N_JOINTS))
-    qd = np.empty_like(q)
-    tau = np.empty((n, params.N_JOINTS))
-    sat = np.empty((n, params.N_JOINTS), bool)
-    obj_qpos = np.empty((n + 1, 7)) if has_object else None
-    force = np.zeros(n)
-    gap = np.empty(n) if has_object else None
-    wrench = np.zeros(6)
-    # The loop is Python around C calls: MjData's arrays are bound once (views of its buffers),
-    # so a step costs the physics and the controller's arithmetic, not attribute lookups.
-    nj = params.N_JOINTS
-    qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
-    arm_q, arm_qd = qpos[:nj], qvel[:nj]
-    obj_q = qpos[nj:]
-    for k in range(n):
-        q[k] = arm_q
-        qd[k] = arm_qd
-        if controller == "pd-gravity":
-            tau_model = inverse(q[k], zeros, zeros)
-        elif controller == "pd-feedforward":
-            tau_model = inverse(q_ref[k], qd_ref[k], qdd_ref[k])
-        else:
-            tau_model = zeros
-        tau[k], sat[k] = control_torque(
-            controller, q[k], qd[k], q_ref[k], qd_ref[k], kp, kd, tau_model, limit
-        )
-        ctrl[:] = tau[k]
-        if has_object:
-            obj_qpos[k] = obj_q
-        mujoco.mj_step(mj, d)
-        if has_object:  # mj_step leaves the kinematics of the state at the step's start
-            gap[k] = scene.hand_object_gap_m(mj, d, geoms=(hand, obj))
-        if d.ncon:  # the contacts of step k, detected at its start
-            pairs = d.contact.geom
-            for i in range(pairs.shape[0]):
-                g0, g1 = pairs[i]
-                if (g0 == hand and g1 == obj) or (g0 == obj and g1 == hand):
-                    mujoco.mj_contactForce(mj, d, i, wrench)
-                    force[k] += wrench[0]
-    q[n] = arm_q
-    qd[n] = arm_qd
-    if has_object:
-        obj_qpos[n] = obj_q
-    return Rollout(dt, t[:-1], q, qd, q_ref, qd_ref, qdd_ref, tau, sat, obj_qpos, force, gap)
+    return t, q_ref, qd_ref, qdd_ref
 
 
 # ---- batched MJX rollout --------------------------------------------------------------------

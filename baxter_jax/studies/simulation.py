@@ -15,6 +15,7 @@ import functools
 import inspect
 import itertools
 import os
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -29,14 +30,10 @@ import scipy.signal
 from baxter_jax import params
 from baxter_jax.energy import Evaluator, Task, cpu_compiler_options, validate_coefficients
 from baxter_jax.params import ArmParams
-from baxter_jax.physics import control, scene
-from baxter_jax.physics.control import Gains, Rollout
+from baxter_jax.physics import closed_loop, control
+from baxter_jax.physics.closed_loop import Gains, Rollout
 from baxter_jax.util.io import mark_non_finite, write_json_atomic
 
-# Zero-phase 4th-order Butterworth low-pass on the executed joint velocities before differentiating
-# twice for the jerk: it removes the step-to-step noise of the Euler integration but keeps the lightly
-# damped PD loops' ringing (1-20 Hz, docs/simulation.md), which is real motion.
-JERK_FILTER_HZ = 50.0
 STUDY_SETS = ("nominal", "paper-ga", "paper-gs")
 
 
@@ -51,50 +48,6 @@ def model_energy_J(B, C, task: Task, arm: ArmParams | None = None) -> float:
     with jax.enable_x64(True):
         report = _evaluator(task, arm).evaluate(np.asarray(B)[None], np.asarray(C)[None])
         return float(report.energy_J[0])
-
-
-def peak_jerk_rad_s3(qd_rad_s: np.ndarray, dt: float) -> np.ndarray:
-    """Peak |jerk| (rad/s^3) per joint, (7,), of sampled velocities (T, 7) low-passed at JERK_FILTER_HZ."""
-    cutoff = min(JERK_FILTER_HZ, 0.4 / dt)  # below Nyquist for coarse steps
-    b, a = scipy.signal.butter(4, cutoff, fs=1.0 / dt)
-    smooth = scipy.signal.filtfilt(b, a, qd_rad_s, axis=0)
-    jerk = np.gradient(np.gradient(smooth, dt, axis=0), dt, axis=0)
-    return np.max(np.abs(jerk), axis=0)
-
-
-def measurements(r: Rollout) -> dict[str, Any]:
-    """Measured energy, tracking, saturation, jerk and the object's verdict of a rollout (JSON-able)."""
-    power = r.tau_Nm * r.qd_rad_s[:-1]
-    per_joint = np.sum(np.abs(power), axis=0) * r.dt
-    err = np.abs(r.q_rad - r.q_ref_rad)
-    out: dict[str, Any] = {
-        "measured_energy_J": float(per_joint.sum()),
-        "measured_energy_per_joint_J": per_joint.tolist(),
-        "max_tracking_error_deg": np.degrees(err.max(axis=0)).tolist(),
-        "final_error_deg": np.degrees(err[-1]).tolist(),
-        "saturated_steps": int(r.saturated.any(axis=1).sum()),
-        "saturated_steps_per_joint": r.saturated.sum(axis=0).tolist(),
-        "peak_abs_torque_Nm": np.max(np.abs(r.tau_Nm), axis=0).tolist(),
-        "peak_abs_power_W": np.max(np.abs(power), axis=0).tolist(),
-        "peak_jerk_rad_s3": peak_jerk_rad_s3(r.qd_rad_s, r.dt).tolist(),
-        "reference_peak_jerk_rad_s3": np.max(
-            np.abs(np.gradient(r.qdd_ref_rad_s2, r.dt, axis=0)), axis=0
-        ).tolist(),
-    }
-    if r.object_qpos is None:
-        out["collision"] = None
-        return out
-    touching = np.nonzero(r.contact_force_N > 0)[0]
-    out["collision"] = {
-        "first_contact_s": float(r.t_s[touching[0]]) if touching.size else None,
-        "contact_steps": int(touching.size),
-        "peak_contact_force_N": float(r.contact_force_N.max()),
-        "object_displacement_m": float(
-            np.linalg.norm(r.object_qpos[-1, :3] - r.object_qpos[0, :3])
-        ),
-        "min_hand_clearance_m": float(r.hand_gap_m.min()),
-    }
-    return out
 
 
 def simulate_rollout(
@@ -173,31 +126,63 @@ def simulate_many(
         prepared.append((B, C, loop))
     workers = default_workers(limit=None) if workers is None else workers
     t0 = time.perf_counter()
-    steps = sum(control.n_steps(loop["task"].t_final_s, loop["dt"]) for *_, loop in prepared)
-    if workers > 1 and len(prepared) > 1 and steps >= PARALLEL_MIN_STEPS:
+    # What each loop sends, computed here (JAX, float64) once per set and grid: the workers then
+    # need numpy and C MuJoCo only (physics/closed_loop.py), not JAX.
+    references: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
+    runs = []
+    for B, C, loop in prepared:
+        task = loop["task"]
+        key = (B.tobytes(), C.tobytes(), task, loop["dt"], loop["hold_hz"])
+        if loop["reference_override"] is not None or key not in references:
+            refs = control.loop_references(
+                B, C, task.start_deg, task.end_deg, task.t_final_s, loop["dt"],
+                loop["hold_hz"], loop["reference_override"],
+            )  # fmt: skip
+            if loop["reference_override"] is not None:
+                key = id(refs)
+            references[key] = refs
+        runs.append(
+            {
+                **{k: loop[k] for k in ("arm", "clearance_m", "with_object", "dt", "controller")},
+                "gains": loop["gains"] or control.Gains(),
+                **dict(zip(("t", "q_ref", "qd_ref", "qdd_ref"), references[key], strict=True)),
+            }
+        )
+    references_s = time.perf_counter() - t0
+    steps = sum(run["t"].size - 1 for run in runs)
+    pool = None
+    if workers > 1 and len(runs) > 1 and steps >= PARALLEL_MIN_STEPS:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(
-            min(workers, len(prepared)),
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_cpu_only,
-        ) as pool:
-            loops = list(pool.map(_closed_loop_job, prepared, keep))
-        used = min(workers, len(prepared))
+        used = min(workers, len(runs))
+        pool = ProcessPoolExecutor(used, mp_context=multiprocessing.get_context("spawn"))
+        pending = pool.map(closed_loop.scene_run, runs, keep)
     else:
-        loops = [_closed_loop_job(p, k) for p, k in zip(prepared, keep, strict=True)]
         used = 1
-    pool_s = time.perf_counter() - t0
     # The model's energies depend on the set, grid and arm only, not on the controller or the
-    # clearance: each distinct one is computed once (the sweeps repeat a set 18 times).
+    # clearance: each distinct one is computed once (the sweeps repeat a set 18 times), here while
+    # the workers run the loops.
+    t1 = time.perf_counter()
     energies: dict[tuple[Any, ...], float] = {}
+    for (B, C, loop), run in zip(prepared, runs, strict=True):
+        step_task = Task(
+            loop["task"].start_deg, loop["task"].end_deg, loop["task"].t_final_s, run["t"].size
+        )
+        for task in (loop["task"], step_task):
+            key = (B.tobytes(), C.tobytes(), task, loop["arm"])
+            if key not in energies:
+                energies[key] = model_energy_J(B, C, task, loop["arm"])
+    energies_s = time.perf_counter() - t1
+    if pool is None:
+        loops = [closed_loop.scene_run(run, k) for run, k in zip(runs, keep, strict=True)]
+    else:
+        with pool:
+            loops = list(pending)
+    pool_s = time.perf_counter() - t0
 
     def energy(B: np.ndarray, C: np.ndarray, task: Task, arm: ArmParams | None) -> float:
-        key = (B.tobytes(), C.tobytes(), task, arm)
-        if key not in energies:
-            energies[key] = model_energy_J(B, C, task, arm)
-        return energies[key]
+        return energies[(B.tobytes(), C.tobytes(), task, arm)]
 
     out = [
         (_result(B, C, n_t, meas, energy=energy, **loop), r)
@@ -208,45 +193,10 @@ def simulate_many(
             processes=used,
             loops_s=sum(seconds for *_, seconds in loops),
             pool_s=pool_s,
-            energies_s=time.perf_counter() - t0 - pool_s,
+            references_s=references_s,
+            energies_s=energies_s,
         )
     return out
-
-
-def _cpu_only() -> None:
-    """A simulation worker computes its references with JAX on the host, never on an accelerator."""
-    jax.config.update("jax_platforms", "cpu")
-
-
-def _closed_loop_job(
-    prepared: tuple[np.ndarray, np.ndarray, dict[str, Any]], keep: bool
-) -> tuple[Rollout | None, dict[str, Any], int, float]:
-    B, C, loop = prepared
-    t0 = time.perf_counter()
-    r, meas = _closed_loop(B, C, **loop)
-    return (r if keep else None), meas, r.t_s.size, time.perf_counter() - t0
-
-
-def _closed_loop(
-    B, C, *, controller, dt, task, clearance_m, with_object, hold_hz, gains, arm, reference_override
-) -> tuple[Rollout, dict[str, Any]]:
-    """The C MuJoCo part of `simulate_rollout` (no JAX): the rollout and its measurements."""
-    mj = scene.scene_model(arm, clearance_m=clearance_m, with_object=with_object)
-    mj.opt.timestep = dt
-    r = control.rollout_c(
-        mj,
-        B,
-        C,
-        controller=controller,
-        gains=gains,
-        start_deg=task.start_deg,
-        end_deg=task.end_deg,
-        t_final_s=task.t_final_s,
-        hold_hz=hold_hz,
-        arm=arm,
-        reference_override=reference_override,
-    )
-    return r, measurements(r)
 
 
 def _result(
@@ -557,8 +507,25 @@ def experiment_stage(
     sweep_jobs = [job for js in sweeps.values() for job in js]
     t0 = time.perf_counter()
     loop_timings: dict[str, Any] = {}
+    fitted: dict[str, Any] = {}
+    if with_fit:  # its own loop, here beside the workers' (it needs no result of theirs)
+
+        def fit() -> None:
+            t_fit = time.perf_counter()
+            try:
+                fitted["record"] = fit_nominal(dt=dt, task=task)
+            except BaseException as error:  # noqa: BLE001 - raised below, in this thread
+                fitted["error"] = error
+            fitted["wall_s"] = time.perf_counter() - t_fit
+
+        fitting = threading.Thread(target=fit, name="baxter-jax-nominal-fit")
+        fitting.start()
     done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs), timings=loop_timings)
     wall_s = {"closed_loops": time.perf_counter() - t0, "closed_loop_pool": loop_timings}
+    if with_fit:
+        fitting.join()
+        if "error" in fitted:
+            raise fitted["error"]
     runs: dict[str, dict[str, Any]] = {name: {} for name in all_sets}
     default_runs: dict[str, tuple[dict[str, Any], Rollout]] = {}
     for (name, ctrl), (res, r) in zip(named, done[: len(jobs)], strict=True):
@@ -591,9 +558,8 @@ def experiment_stage(
         "shown_optimum": shown,
     }
     if with_fit:
-        t0 = time.perf_counter()
-        record["nominal_fit"] = fit_nominal(dt=dt, task=task)
-        wall_s["nominal_fit"] = time.perf_counter() - t0
+        record["nominal_fit"] = fitted["record"]
+        wall_s["nominal_fit"] = fitted["wall_s"]  # beside the closed loops
     if figures is not None and default_runs:
         t0 = time.perf_counter()
         record["figures"] = figures(out, default_runs, shown)
