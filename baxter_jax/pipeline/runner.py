@@ -33,7 +33,6 @@ rewritten after each finished unit of work, and a resumed run skips what it reco
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import sys
@@ -55,11 +54,7 @@ from baxter_jax.studies.common import (
     evaluator_for,
     feasible,
 )
-from baxter_jax.util.compilation import (
-    Compilations,
-    add_counted_elsewhere,
-    count_compilations,
-)
+from baxter_jax.util.compilation import Compilations, count_compilations
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import (
     claim_results_dir,
@@ -68,12 +63,7 @@ from baxter_jax.util.io import (
     write_json_atomic,
     write_text_atomic,
 )
-from baxter_jax.util.parallel import (
-    default_workers,
-    processes_pay,
-    run_grouped,
-    run_grouped_in_processes,
-)
+from baxter_jax.util.parallel import default_workers, run_grouped
 from baxter_jax.util.progress import ProgressBar
 
 __all__ = ["STAGES", "run_experiment"]
@@ -187,59 +177,19 @@ def optimize_run(run: _Run, preset: str, method: str, seed: int, **folder: Any) 
     )
 
 
-def _unit_key(unit: tuple[str, str, int]) -> str:
-    preset, method, seed = unit
-    return f"{preset}/{method}/seed{seed}"
-
-
-def _optimize_unit(run: _Run, unit: tuple[str, str, int]) -> dict[str, Any]:
-    """One run of the optimize stage into its folder (resumed if it holds one), as its entry of
-    ``results['optimize_runs']``: the optimum, its float64 record and the run's counts."""
-    preset, method, seed = unit
-    folder = run.out / "optimize" / preset / method / f"seed{seed}"
-    kwargs = {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
-    best = optimize_run(run, preset, method, seed, **kwargs)
-    rec = run.record(best["B"], best["C"], _unit_key(unit))
-    return {
-        "preset": preset,
-        "method": method,
-        "seed": seed,
-        "energy_J": rec["energy_J"],
-        "energy_run_dtype_J": best["best_energy_J"],
-        "objective_J": best["objective_J"],
-        "B": best["B"],
-        "C": best["C"],
-        "feasible_strict": feasible(rec),
-        "evaluations": best["evaluations"],
-        "gradient_evaluations": best["gradient_evaluations"],
-        "wall_s": best["wall_s"],
-        "reason": best["reason"],
-        "distinct_minima": len(best.get("minima", [])) or None,
-        "report": rec,
-        "folder": str(folder.relative_to(run.out)),
-    }
-
-
-def _optimize_unit_in_process(
-    experiment: Experiment, out: str, unit: tuple[str, str, int]
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """:func:`_optimize_unit` in a worker process, with the compilations it counted there (its
-    evaluators are cached by value: the units of a process share their programs)."""
-    with count_compilations() as compiled:
-        entry = _optimize_unit(_Run(experiment, Path(out), {}, progress=False), unit)
-    return entry, compiled.as_dict()
-
-
 def _optimize(run: _Run) -> None:
     from baxter_jax.studies.optimization import program_group
 
     cfg = run.experiment.optimize
     units = [(p, m, s) for p in cfg.presets for m in cfg.methods for s in cfg.seeds]
-    key_of = _unit_key
     done = run.results.setdefault("optimize_runs", {})
     bar = run.bar("optimize", len(units))
     lock = threading.Lock()
     finished = [0]
+
+    def key_of(unit: tuple[str, str, int]) -> str:
+        preset, method, seed = unit
+        return f"{preset}/{method}/seed{seed}"
 
     def show(key: str) -> None:  # under the lock
         finished[0] += 1
@@ -247,37 +197,42 @@ def _optimize(run: _Run) -> None:
             r = done[key]
             bar.update(finished[0], f"{key}: {r['energy_J']:.4f} J in {r['wall_s']:.1f} s")
 
-    def keep(unit: tuple[str, str, int], entry: dict[str, Any]) -> None:
+    def one(unit: tuple[str, str, int]) -> None:
+        preset, method, seed = unit
+        key = key_of(unit)
+        folder = run.out / "optimize" / preset / method / f"seed{seed}"
+        kwargs = {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
+        best = optimize_run(run, preset, method, seed, **kwargs)
+        rec = run.record(best["B"], best["C"], key)
         with lock:
-            done[key_of(unit)] = entry
+            done[key] = {
+                "preset": preset,
+                "method": method,
+                "seed": seed,
+                "energy_J": rec["energy_J"],
+                "energy_run_dtype_J": best["best_energy_J"],
+                "objective_J": best["objective_J"],
+                "B": best["B"],
+                "C": best["C"],
+                "feasible_strict": feasible(rec),
+                "evaluations": best["evaluations"],
+                "gradient_evaluations": best["gradient_evaluations"],
+                "wall_s": best["wall_s"],
+                "reason": best["reason"],
+                "distinct_minima": len(best.get("minima", [])) or None,
+                "report": rec,
+                "folder": str(folder.relative_to(run.out)),
+            }
             run.save()
-            show(key_of(unit))
+            show(key)
 
     for unit in units:
         if key_of(unit) in done:
             show(key_of(unit))
     todo = [u for u in units if key_of(u) not in done]
-    if processes_pay() and default_workers() > 1 and len(todo) > 1:
-        # A process for each preset and method (its seeds one after another, sharing programs):
-        # their tracing and cache reads go side by side instead of taking turns at one GIL.
-        def kept(i: int, result: tuple[dict[str, Any], dict[str, Any]]) -> None:
-            entry, counts = result
-            add_counted_elsewhere(counts)
-            keep(todo[i], entry)
-
-        run_grouped_in_processes(
-            todo,
-            lambda u: u[:2],
-            functools.partial(_optimize_unit_in_process, run.experiment, str(run.out)),
-            default_workers(limit=None),
-            initializer=schedule.worker_setup,
-            initargs=(schedule.jax_settings(),),
-            on_result=kept,
-        )
-    else:
-        # Runs that share compiled programs run one after another; the others side by side.
-        groups = {u: program_group(u[1], u[0], run.evaluator, cfg.penalty_weight_J) for u in todo}
-        run_grouped(todo, groups.__getitem__, lambda u: keep(u, _optimize_unit(run, u)))
+    # Runs that share compiled programs run one after another; the others side by side.
+    groups = {u: program_group(u[1], u[0], run.evaluator, cfg.penalty_weight_J) for u in todo}
+    run_grouped(todo, groups.__getitem__, one)
     ordered = {key_of(u): done[key_of(u)] for u in units}  # the config's order, as one at a time
     done.clear()
     done.update(ordered)
@@ -385,110 +340,46 @@ def _sensitivity(run: _Run) -> None:
         )
 
 
-def _stepsize_preset(run: _Run, preset: str, compile_s: float) -> dict[str, Any]:
-    """One preset's step-size study (its solvers already compiled, in ``compile_s``)."""
-    from baxter_jax.studies import stepsize as st
-
-    cfg = run.experiment.stepsize
-    return st.stepsize_study(
-        cfg.steps,
-        preset=preset,
-        seed=cfg.seed,
-        n_starts=cfg.n_starts,
-        max_iterations=cfg.max_iterations,
-        evaluator=run.evaluator64,
-        options=dict(cfg.options),
-        compile_s=compile_s,
-    )
-
-
-def _stepsize_config(run: _Run) -> Any:
-    from baxter_jax.studies import stepsize as st
-
-    cfg = run.experiment.stepsize
-    return st.stepsize_config(cfg.n_starts, cfg.max_iterations, dict(cfg.options))
-
-
-def _stepsize_in_process(
-    experiment: Experiment, out: str, preset: str
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """A preset's step-size study in a worker process, its solvers compiled there first; with
-    the compilations it counted."""
-    from baxter_jax.studies import stepsize as st
-
-    run = _Run(experiment, Path(out), {}, progress=False)
-    with count_compilations() as compiled:
-        compile_s = st.compile_solvers(
-            [preset], run.evaluator64, _stepsize_config(run), experiment.stepsize.seed
-        )[preset]
-        rec = _stepsize_preset(run, preset, compile_s)
-    return rec, compiled.as_dict()
-
-
 def _stepsize(run: _Run) -> None:
     from baxter_jax.studies import stepsize as st
 
     cfg = run.experiment.stepsize
     done = run.results.setdefault("stepsize", {})
     todo = [p for p in cfg.presets if p not in done]
+    config = st.stepsize_config(cfg.n_starts, cfg.max_iterations, dict(cfg.options))
+    compiled = st.compile_solvers(todo, run.evaluator64, config, cfg.seed) if todo else {}
     bar = run.bar("stepsize", len(cfg.presets))
-    shown = [0]
-
-    def keep(preset: str, rec: dict[str, Any]) -> None:
-        folder = run.out / "stepsize" / preset
-        st.write_outputs(
-            str(folder),
-            rec,
-            {"stepsize": dataclasses.asdict(cfg), "model": rec["model"], **run_info()},
-        )
-        done[preset] = {
-            "rows": rec["rows"],
-            "summary": rec["summary"],
-            "text": rec["text"],
-            "wall_s": rec["wall_s"],
-            "compile_s": rec["compile_s"],
-            "folder": str(folder.relative_to(run.out)),
-        }
-        run.save()
-        show()
-
-    def show() -> None:
-        shown[0] += 1
+    for i, preset in enumerate(cfg.presets):
+        if preset not in done:
+            rec = st.stepsize_study(
+                cfg.steps,
+                preset=preset,
+                seed=cfg.seed,
+                n_starts=cfg.n_starts,
+                max_iterations=cfg.max_iterations,
+                evaluator=run.evaluator64,
+                options=dict(cfg.options),
+                compile_s=compiled[preset],
+            )
+            folder = run.out / "stepsize" / preset
+            st.write_outputs(
+                str(folder),
+                rec,
+                {"stepsize": dataclasses.asdict(cfg), "model": rec["model"], **run_info()},
+            )
+            done[preset] = {
+                "rows": rec["rows"],
+                "summary": rec["summary"],
+                "text": rec["text"],
+                "wall_s": rec["wall_s"],
+                "compile_s": rec["compile_s"],
+                "folder": str(folder.relative_to(run.out)),
+            }
+            run.save()
         if bar is not None:
-            last = [p for p in cfg.presets if p in done][-1]
-            bar.update(shown[0], f"{last}: {done[last]['wall_s']:.1f} s")
-
-    for _ in cfg.presets[: len(cfg.presets) - len(todo)]:
-        show()
-    if processes_pay() and default_workers() > 1 and len(todo) > 1:
-        # A process for each preset: its solvers' tracing and cache reads beside the others'.
-        def kept(i: int, result: tuple[dict[str, Any], dict[str, Any]]) -> None:
-            rec, counts = result
-            add_counted_elsewhere(counts)
-            keep(todo[i], rec)
-
-        run_grouped_in_processes(
-            todo,
-            lambda preset: preset,
-            functools.partial(_stepsize_in_process, run.experiment, str(run.out)),
-            default_workers(limit=None),
-            initializer=schedule.worker_setup,
-            initargs=(schedule.jax_settings(),),
-            on_result=kept,
-        )
-    else:
-        compiled = (
-            st.compile_solvers(todo, run.evaluator64, _stepsize_config(run), cfg.seed)
-            if todo
-            else {}
-        )
-        for preset in todo:
-            keep(preset, _stepsize_preset(run, preset, compiled[preset]))
+            bar.update(i + 1, f"{preset}: {done[preset]['wall_s']:.1f} s")
     if bar is not None:
         bar.close()
-    done_in_order = {p: done[p] for p in cfg.presets}
-    done.clear()
-    done.update(done_in_order)
     for preset in cfg.presets:
         s = done[preset]["summary"]
         if "iterations_change_percent_largest_vs_smallest" in s:

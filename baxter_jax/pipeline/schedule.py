@@ -33,15 +33,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = [
-    "DEPENDS",
-    "INLINE",
-    "OWNS",
-    "PRIORITY",
-    "jax_settings",
-    "run_side_by_side",
-    "worker_setup",
-]
+__all__ = ["DEPENDS", "INLINE", "OWNS", "PRIORITY", "jax_settings", "run_side_by_side"]
 
 # The stages of a run, in the order one after another runs them.
 STAGES = (
@@ -138,22 +130,6 @@ def _exit_with_parent() -> None:
     threading.Thread(target=watch, daemon=True, name="baxter-jax-parent-watch").start()
 
 
-def worker_setup(settings: dict[str, Any]) -> None:
-    """The start of a stage's own worker process (``initializer`` of
-    :func:`baxter_jax.util.parallel.run_grouped_in_processes`): the caller's JAX options
-    (:func:`jax_settings`), and an end with the stage's process."""
-    _exit_with_parent()
-    _apply(settings)
-
-
-def _apply(settings: dict[str, Any]) -> None:
-    import jax
-
-    for name, value in settings.items():
-        if value is not None:
-            jax.config.update(name, value)
-
-
 def _stage_process(
     stage: str,
     experiment: Any,
@@ -165,7 +141,11 @@ def _stage_process(
 ) -> None:
     """A stage in a process of its own; everything it reports goes to ``messages``."""
     _exit_with_parent()
-    _apply(settings)
+    import jax
+
+    for name, value in settings.items():
+        if value is not None:
+            jax.config.update(name, value)
     from baxter_jax.pipeline import runner
 
     try:

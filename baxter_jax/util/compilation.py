@@ -29,11 +29,7 @@ TRACE_EVENTS = (
     "/jax/core/compile/jaxpr_to_mlir_module_duration",
 )
 
-__all__ = ["Compilations", "add_counted_elsewhere", "count_compilations"]
-
-# the counters of the open count_compilations blocks, each with the lock its listeners take
-_ACTIVE: list[tuple[Compilations, threading.Lock]] = []
-_ACTIVE_LOCK = threading.Lock()
+__all__ = ["Compilations", "count_compilations"]
 
 
 @dataclasses.dataclass
@@ -66,11 +62,6 @@ class Compilations:
             cache_hit_seconds=float(counts["cache_hit_s"]),
             trace_seconds=float(counts["trace_s"]),
         )
-
-    def add(self, other: Compilations) -> None:
-        """Add another counter's counts and times to this one."""
-        for field in dataclasses.fields(self):
-            setattr(self, field.name, getattr(self, field.name) + getattr(other, field.name))
 
     def summary(self) -> str:
         """One line for a stage summary, e.g. ``12 compilations (8.1 s), 3 cache hits``."""
@@ -108,22 +99,8 @@ def count_compilations() -> Iterator[Compilations]:
 
     monitoring.register_event_listener(on_event)
     monitoring.register_event_duration_secs_listener(on_duration)
-    with _ACTIVE_LOCK:
-        _ACTIVE.append((seen, lock))
     try:
         yield seen
     finally:
-        with _ACTIVE_LOCK:
-            _ACTIVE[:] = [entry for entry in _ACTIVE if entry[0] is not seen]
         monitoring.unregister_event_duration_listener(on_duration)
         monitoring.unregister_event_listener(on_event)
-
-
-def add_counted_elsewhere(counts: dict[str, Any]) -> None:
-    """Add the counts of work done in another process (:meth:`Compilations.as_dict`, sent back
-    from a worker) to every :func:`count_compilations` block now open in this process."""
-    other = Compilations.from_dict(counts)
-    with _ACTIVE_LOCK:
-        for seen, lock in _ACTIVE:
-            with lock:
-                seen.add(other)
