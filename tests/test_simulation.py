@@ -382,3 +382,17 @@ def test_closed_loops_in_worker_processes_equal_the_same_loops_here(monkeypatch)
     for (res, _), job in zip(again, jobs, strict=True):
         assert res["model_energy_J"] == real(job["B"], job["C"], Task())
         assert res["model_energy_step_grid_J"] == real(job["B"], job["C"], Task(n_samples=3001))
+
+
+def test_closed_loop_workers_import_no_jax():
+    """A closed-loop worker (spawned: it imports its parent's main module, e.g. the baxter-jax
+    script, and physics/closed_loop.py) needs numpy, SciPy and C MuJoCo, not JAX."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, baxter_jax, baxter_jax.cli, baxter_jax.physics.closed_loop; "
+        "print(sorted(m for m in sys.modules if m == 'jax' or m.startswith('jax.')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
