@@ -101,13 +101,15 @@ def simulate_many(
     """`simulate_rollout(**job)` for every job (``B``, ``C`` and `simulate_rollout`'s keywords).
 
     The closed loops run side by side in up to ``workers`` processes (default every core, or
-    ``BAXTER_JAX_WORKERS``: :func:`baxter_jax.util.parallel.default_workers`; spawned, JAX on
-    their CPU; only where the jobs have :data:`PARALLEL_MIN_STEPS` physics steps in all), the
-    model energies here. Each loop is the same C MuJoCo arithmetic in any process, so results
-    do not depend on ``workers``. ``keep_rollouts[i]`` False returns None for job i's rollout (not sent back).
-    ``timings``, if given, receives the processes used, the seconds of the closed loops
-    themselves summed over the jobs (``loops_s``), of the whole pool (``pool_s``: process starts
-    and imports too) and of the model energies here (``energies_s``).
+    ``BAXTER_JAX_WORKERS``: :func:`baxter_jax.util.parallel.default_workers`; spawned; they
+    import no JAX: :mod:`baxter_jax.physics.closed_loop`; only where the jobs have
+    :data:`PARALLEL_MIN_STEPS` physics steps in all). Here, each distinct reference is computed
+    once before and the model energies while they run. Each loop is the same C MuJoCo arithmetic
+    in any process, so results do not depend on ``workers``. ``keep_rollouts[i]`` False returns
+    None for job i's rollout (not sent back). ``timings``, if given, receives the processes used,
+    the seconds of the references (``references_s``), of the closed loops themselves summed over
+    the jobs (``loops_s``), of the whole pool (``pool_s``: process starts and imports too, the
+    energies beside them) and of the model energies (``energies_s``).
     """
     from baxter_jax.util.parallel import default_workers
 
@@ -151,6 +153,7 @@ def simulate_many(
     references_s = time.perf_counter() - t0
     steps = sum(run["t"].size - 1 for run in runs)
     pool = None
+    t_pool = time.perf_counter()
     if workers > 1 and len(runs) > 1 and steps >= PARALLEL_MIN_STEPS:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -163,23 +166,26 @@ def simulate_many(
     # The model's energies depend on the set, grid and arm only, not on the controller or the
     # clearance: each distinct one is computed once (the sweeps repeat a set 18 times), here while
     # the workers run the loops.
-    t1 = time.perf_counter()
     energies: dict[tuple[Any, ...], float] = {}
-    for (B, C, loop), run in zip(prepared, runs, strict=True):
-        step_task = Task(
-            loop["task"].start_deg, loop["task"].end_deg, loop["task"].t_final_s, run["t"].size
-        )
-        for task in (loop["task"], step_task):
-            key = (B.tobytes(), C.tobytes(), task, loop["arm"])
-            if key not in energies:
-                energies[key] = model_energy_J(B, C, task, loop["arm"])
-    energies_s = time.perf_counter() - t1
-    if pool is None:
-        loops = [closed_loop.scene_run(run, k) for run, k in zip(runs, keep, strict=True)]
-    else:
-        with pool:
+    try:
+        t1 = time.perf_counter()
+        for (B, C, loop), run in zip(prepared, runs, strict=True):
+            step_task = Task(
+                loop["task"].start_deg, loop["task"].end_deg, loop["task"].t_final_s, run["t"].size
+            )
+            for task in (loop["task"], step_task):
+                key = (B.tobytes(), C.tobytes(), task, loop["arm"])
+                if key not in energies:
+                    energies[key] = model_energy_J(B, C, task, loop["arm"])
+        energies_s = time.perf_counter() - t1
+        if pool is None:
+            loops = [closed_loop.scene_run(run, k) for run, k in zip(runs, keep, strict=True)]
+        else:
             loops = list(pending)
-    pool_s = time.perf_counter() - t0
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    pool_s = time.perf_counter() - t_pool
 
     def energy(B: np.ndarray, C: np.ndarray, task: Task, arm: ArmParams | None) -> float:
         return energies[(B.tobytes(), C.tobytes(), task, arm)]
