@@ -2,6 +2,7 @@
 
     python benchmarks/kernel.py reference --out FILE      # float64 MJX on the CPU (x64), once
     python benchmarks/kernel.py gpu --reference FILE --out DIR [--quick]
+    python benchmarks/kernel.py accuracy --reference FILE --out FILE.json [--backends rnea-pallas,rnea]
 
 ``reference`` evaluates random candidates of the study's box and corners of it with MJX in
 float64 (energies, peaks, arrival errors, and the gradients of the energy and of the strict
@@ -309,6 +310,27 @@ def gpu(args) -> None:
     print(f"wrote {path}")
 
 
+def accuracy_only(args) -> None:
+    """The float32 checks alone (step 1 of ``gpu``), one backend after another, the record saved
+    after each."""
+    info = run_info()
+    path = pathlib.Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ref = json.loads(pathlib.Path(args.reference).read_text())
+    record = {
+        **info,
+        "reference": {k: ref[k] for k in ("date_utc", "command", "versions", "device")},
+        "accuracy": [],
+        "wall_s": {},
+    }
+    for backend in args.backends.split(","):
+        t0 = time.perf_counter()
+        record["accuracy"] += accuracy(ref, [backend])
+        record["wall_s"][backend] = time.perf_counter() - t0
+        write_json_atomic(path, record)
+    print(f"wrote {path}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -325,6 +347,11 @@ def main() -> None:
     g.add_argument("--lean", action="store_true", help="accuracy and the targets' rows only")
     g.add_argument("--smoke", action="store_true", help="tiny sizes: check the script on a CPU")
     g.set_defaults(fn=gpu)
+    a = sub.add_parser("accuracy", help="the float32 checks alone")
+    a.add_argument("--reference", required=True)
+    a.add_argument("--out", required=True, help="the JSON record")
+    a.add_argument("--backends", default="rnea-pallas,rnea")
+    a.set_defaults(fn=accuracy_only)
     p = sub.add_parser("profile")
     p.add_argument("--batch", type=int, default=1 << 16)
     p.set_defaults(fn=profile)
