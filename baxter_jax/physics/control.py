@@ -114,7 +114,7 @@ def rollout_c(
         B, C, start_deg, end_deg, t_final_s, dt, hold_hz, reference_override
     )
     return closed_loop.run(
-        mj, t, q_ref, qd_ref, qdd_ref, controller=controller, gains=gains or Gains(), arm=arm
+        mj, t, q_ref, qd_ref, qdd_ref, controller=controller, gains=gains, arm=arm
     )
 
 

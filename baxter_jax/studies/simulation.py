@@ -11,11 +11,11 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import inspect
 import itertools
 import os
-import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
-import scipy.signal
 
 from baxter_jax import params
 from baxter_jax.energy import Evaluator, Task, cpu_compiler_options, validate_coefficients
@@ -131,25 +130,28 @@ def simulate_many(
     # What each loop sends, computed here (JAX, float64) once per set and grid: the workers then
     # need numpy and C MuJoCo only (physics/closed_loop.py), not JAX.
     references: dict[tuple[Any, ...], tuple[np.ndarray, ...]] = {}
-    runs = []
-    for B, C, loop in prepared:
-        task = loop["task"]
+
+    def reference(B: np.ndarray, C: np.ndarray, loop: dict[str, Any]) -> tuple[np.ndarray, ...]:
+        task, override = loop["task"], loop["reference_override"]
         key = (B.tobytes(), C.tobytes(), task, loop["dt"], loop["hold_hz"])
-        if loop["reference_override"] is not None or key not in references:
+        if override is not None or key not in references:
             refs = control.loop_references(
-                B, C, task.start_deg, task.end_deg, task.t_final_s, loop["dt"],
-                loop["hold_hz"], loop["reference_override"],
+                B, C, task.start_deg, task.end_deg, task.t_final_s, loop["dt"], loop["hold_hz"],
+                override,
             )  # fmt: skip
-            if loop["reference_override"] is not None:
-                key = id(refs)
-            references[key] = refs
-        runs.append(
-            {
-                **{k: loop[k] for k in ("arm", "clearance_m", "with_object", "dt", "controller")},
-                "gains": loop["gains"] or control.Gains(),
-                **dict(zip(("t", "q_ref", "qd_ref", "qdd_ref"), references[key], strict=True)),
-            }
-        )
+            if override is None:
+                references[key] = refs
+            return refs
+        return references[key]
+
+    runs = [
+        {
+            **{k: loop[k] for k in ("arm", "clearance_m", "with_object", "dt", "controller")},
+            "gains": loop["gains"],
+            **dict(zip(("t", "q_ref", "qd_ref", "qdd_ref"), reference(B, C, loop), strict=True)),
+        }
+        for B, C, loop in prepared
+    ]
     references_s = time.perf_counter() - t0
     steps = sum(run["t"].size - 1 for run in runs)
     pool = None
@@ -167,16 +169,21 @@ def simulate_many(
     # clearance: each distinct one is computed once (the sweeps repeat a set 18 times), here while
     # the workers run the loops.
     energies: dict[tuple[Any, ...], float] = {}
+
+    def energy(B: np.ndarray, C: np.ndarray, task: Task, arm: ArmParams | None) -> float:
+        key = (B.tobytes(), C.tobytes(), task, arm)
+        if key not in energies:
+            energies[key] = model_energy_J(B, C, task, arm)
+        return energies[key]
+
     try:
         t1 = time.perf_counter()
         for (B, C, loop), run in zip(prepared, runs, strict=True):
-            step_task = Task(
-                loop["task"].start_deg, loop["task"].end_deg, loop["task"].t_final_s, run["t"].size
+            task = loop["task"]
+            energy(B, C, task, loop["arm"])  # on the task's grid and the steps' (as _result asks)
+            energy(
+                B, C, Task(task.start_deg, task.end_deg, task.t_final_s, run["t"].size), loop["arm"]
             )
-            for task in (loop["task"], step_task):
-                key = (B.tobytes(), C.tobytes(), task, loop["arm"])
-                if key not in energies:
-                    energies[key] = model_energy_J(B, C, task, loop["arm"])
         energies_s = time.perf_counter() - t1
         if pool is None:
             loops = [closed_loop.scene_run(run, k) for run, k in zip(runs, keep, strict=True)]
@@ -186,10 +193,6 @@ def simulate_many(
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     pool_s = time.perf_counter() - t_pool
-
-    def energy(B: np.ndarray, C: np.ndarray, task: Task, arm: ArmParams | None) -> float:
-        return energies[(B.tobytes(), C.tobytes(), task, arm)]
-
     out = [
         (_result(B, C, n_t, meas, energy=energy, **loop), r)
         for (B, C, loop), (r, meas, n_t, _) in zip(prepared, loops, strict=True)
@@ -513,25 +516,19 @@ def experiment_stage(
     sweep_jobs = [job for js in sweeps.values() for job in js]
     t0 = time.perf_counter()
     loop_timings: dict[str, Any] = {}
-    fitted: dict[str, Any] = {}
-    if with_fit:  # its own loop, here beside the workers' (it needs no result of theirs)
 
-        def fit() -> None:
-            t_fit = time.perf_counter()
-            try:
-                fitted["record"] = fit_nominal(dt=dt, task=task)
-            except BaseException as error:  # noqa: BLE001 - raised below, in this thread
-                fitted["error"] = error
-            fitted["wall_s"] = time.perf_counter() - t_fit
+    def fit() -> tuple[dict[str, Any], float]:
+        t_fit = time.perf_counter()
+        return fit_nominal(dt=dt, task=task), time.perf_counter() - t_fit
 
-        fitting = threading.Thread(target=fit, name="baxter-jax-nominal-fit")
-        fitting.start()
-    done = simulate_many(jobs + sweep_jobs, keep + [False] * len(sweep_jobs), timings=loop_timings)
-    wall_s = {"closed_loops": time.perf_counter() - t0, "closed_loop_pool": loop_timings}
-    if with_fit:
-        fitting.join()
-        if "error" in fitted:
-            raise fitted["error"]
+    # the fit runs its own loop in a thread here, beside the workers' (it needs no result of theirs)
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="baxter-jax-fit") as beside:
+        fitting = beside.submit(fit) if with_fit else None
+        done = simulate_many(
+            jobs + sweep_jobs, keep + [False] * len(sweep_jobs), timings=loop_timings
+        )
+        wall_s = {"closed_loops": time.perf_counter() - t0, "closed_loop_pool": loop_timings}
+        fitted = fitting.result() if fitting is not None else None  # raises the fit's error
     runs: dict[str, dict[str, Any]] = {name: {} for name in all_sets}
     default_runs: dict[str, tuple[dict[str, Any], Rollout]] = {}
     for (name, ctrl), (res, r) in zip(named, done[: len(jobs)], strict=True):
@@ -564,8 +561,7 @@ def experiment_stage(
         "shown_optimum": shown,
     }
     if with_fit:
-        record["nominal_fit"] = fitted["record"]
-        wall_s["nominal_fit"] = fitted["wall_s"]  # beside the closed loops
+        record["nominal_fit"], wall_s["nominal_fit"] = fitted  # the fit's seconds: beside the loops
     if figures is not None and default_runs:
         t0 = time.perf_counter()
         record["figures"] = figures(out, default_runs, shown)
