@@ -15,7 +15,7 @@ Usage::
 """
 
 from . import cmaes, ga, multistart
-from .base import BoxProblem, Optimizer, Result, RunOutput, load_state, run, save_state
+from .base import BoxProblem, Optimizer, Result, RunOutput, load_state, run, run_lanes, save_state
 
 __all__ = [
     "BoxProblem",
@@ -27,5 +27,6 @@ __all__ = [
     "load_state",
     "multistart",
     "run",
+    "run_lanes",
     "save_state",
 ]

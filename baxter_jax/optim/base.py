@@ -81,6 +81,7 @@ __all__ = [
     "reflect_into_box",
     "resolve_aliases",
     "run",
+    "run_lanes",
     "save_state",
 ]
 
@@ -615,6 +616,7 @@ class Method:
     metrics: Callable[[Any], dict[str, jax.Array]]
     make: Callable[..., Bound]
     run_block: Callable[..., tuple[Any, list[dict[str, Any]]]] | None = None
+    run_lanes_block: Callable[..., tuple[Any, list[list[dict[str, Any]]]]] | None = None
     ask: Callable[..., tuple[Any, jax.Array]] | None = None
     tell: Callable[..., Any] | None = None
     objective: Callable[[Any, BoxProblem], BoxProblem] | None = None
@@ -691,8 +693,7 @@ def build(
         static, hyper = hyperparameters(problem, config)
         return fused(state, hyper, problem=problem, config=static)
 
-    @problem_jit(static_argnames=("problem", "config", "block_steps"))
-    def block_jit(
+    def block(
         state: Any,
         hyper: Any,
         limit: jax.Array,
@@ -719,6 +720,25 @@ def build(
             lambda c: (c[0] < limit) & ~c[2], body, (jnp.int32(0), state, jnp.bool_(False), buffers)
         )
         return state, n, buffers
+
+    block_jit = problem_jit(static_argnames=("problem", "config", "block_steps"))(block)
+
+    @problem_jit(static_argnames=("problem", "config", "block_steps"))
+    def lanes_block_jit(
+        states: Any,
+        hyper: Any,
+        limits: jax.Array,
+        max_evaluations: jax.Array,
+        problem: BoxProblem,
+        config: Any,
+        block_steps: int,
+    ) -> tuple[Any, jax.Array, dict[str, jax.Array]]:
+        # The block of every lane at once: a lane's loop ends on its own limit and stop (vmap of
+        # while_loop runs until the last lane is done, the others frozen).
+        def one(state: Any, limit: jax.Array) -> tuple[Any, jax.Array, dict[str, jax.Array]]:
+            return block(state, hyper, limit, max_evaluations, problem, config, block_steps)
+
+        return jax.vmap(one)(states, limits)
 
     def run_block(
         state: Any,
@@ -751,6 +771,36 @@ def build(
         n, buffers = jax.device_get((n, buffers))  # the block's one device-to-host transfer
         return state, _host_records(buffers, int(n))
 
+    def run_lanes_block(
+        states: Any,
+        problem: BoxProblem,
+        config: Any = None,
+        *,
+        limits: Sequence[int],
+        block_steps: int,
+        max_evaluations: int | None = None,
+    ) -> tuple[Any, list[list[dict[str, Any]]]]:
+        """:func:`run_block` for a stack of states (leading axis: lanes), each lane up to its
+        own ``limits[i]`` (0: frozen) steps, in one dispatch; one list of records per lane."""
+        if not all(0 <= lim <= block_steps for lim in limits):
+            raise ValueError(f"limits must be in [0, block_steps={block_steps}], got {limits}")
+        static, hyper = hyperparameters(problem, config)
+        cap = _INT32_MAX if max_evaluations is None else min(int(max_evaluations), _INT32_MAX)
+        states, n, buffers = lanes_block_jit(
+            states,
+            hyper,
+            jnp.asarray(limits, jnp.int32),
+            jnp.int32(cap),
+            problem=problem,
+            config=static,
+            block_steps=block_steps,
+        )
+        n, buffers = jax.device_get((n, buffers))
+        records = [
+            _host_records({k: v[i] for k, v in buffers.items()}, int(n[i])) for i in range(len(n))
+        ]
+        return states, records
+
     jitted_metrics = jax.jit(metrics)
 
     def make(problem: BoxProblem, config: Any = None) -> Bound:
@@ -758,7 +808,12 @@ def build(
         config = config_type() if config is None else config
         return Bound(name, problem, config, init, step, result, jitted_metrics)
 
-    functions = {"step": step, "make": make, "run_block": run_block}
+    functions = {
+        "step": step,
+        "make": make,
+        "run_block": run_block,
+        "run_lanes_block": run_lanes_block,
+    }
     if ask is not None:
         functions.update(_ask_tell(ask, tell, hyperparameters, staged, unless_stopped, two_stage))
     return Method(
@@ -1157,10 +1212,157 @@ def run(
                     stop = "max_evaluations"
                     break
     save(step)
-    hist = {
+    return RunOutput(
+        result=opt.result(state, problem, config),
+        state=state,
+        history=_history_arrays(history),
+        stop=stop,
+    )
+
+
+def _history_arrays(history: Mapping[str, list]) -> dict[str, np.ndarray]:
+    """A run's history lists as :class:`RunOutput` arrays (counts int64, values float64)."""
+    return {
         k: np.asarray(v, dtype=np.int64 if k in ("step", "n_fev", "n_gev") else np.float64)
         for k, v in history.items()
     }
-    return RunOutput(
-        result=opt.result(state, problem, config), state=state, history=hist, stop=stop
-    )
+
+
+def run_lanes(
+    opt: Optimizer,
+    keys: Sequence[jax.Array],
+    problem: BoxProblem,
+    config: Any = None,
+    *,
+    max_steps: int,
+    checkpoint_dirs: Sequence[str | os.PathLike[str] | None] | None = None,
+    checkpoint_seconds: float | None = None,
+    checkpoint_extras: Sequence[Callable[[], dict[str, Any]] | None] | None = None,
+    on_checkpoints: Sequence[Callable[[dict[str, list]], None] | None] | None = None,
+    block_steps: int = DEFAULT_BLOCK_STEPS,
+    max_evaluations: int | None = None,
+) -> list[RunOutput]:
+    """Independent runs of one optimizer on one problem, one per key, as lanes of one program.
+
+    What :func:`run` does for each key (no callback, no ``checkpoint_every``; ``checkpoint_*``
+    per lane), with every lane's block in one dispatch (``jax.vmap`` of the block's loop): on a
+    GPU the runs then cost about one run's latency instead of the sum of theirs. Each lane is the
+    same run as alone up to the floating-point rounding of the batched program (on XLA:CPU the
+    batched reductions round differently in the last bits, so a lane follows its own path from
+    there). A lane's checkpoint is :func:`run`'s, so an interrupted lane resumes alone. The
+    lanes start fresh: a checkpoint already in one of ``checkpoint_dirs`` is refused.
+    """
+    n = len(keys)
+    if n < 1:
+        raise ValueError("run_lanes needs at least one key")
+    check_range("max_steps", max_steps, 0, None, integer=True)
+    check_range("block_steps", block_steps, 1, None, integer=True)
+    if checkpoint_seconds is not None:
+        check_range("checkpoint_seconds", checkpoint_seconds, 0.0, None)
+    if max_evaluations is not None:
+        check_range("max_evaluations", max_evaluations, 1, None, integer=True)
+    if getattr(opt, "run_lanes_block", None) is None:
+        raise TypeError(f"{getattr(opt, 'name', opt)!r} has no lanes block (made by build)")
+    dirs = [None if d is None else os.fspath(d) for d in (checkpoint_dirs or [None] * n)]
+    extras = list(checkpoint_extras or [None] * n)
+    hooks = list(on_checkpoints or [None] * n)
+    if not len(dirs) == len(extras) == len(hooks) == n:
+        raise ValueError(f"checkpoint_dirs, checkpoint_extras and on_checkpoints need {n} entries")
+    config = opt.Config() if config is None else config
+    for d in dirs:
+        if d is not None and read_checkpoint(d) is not None:
+            raise ValueError(f"{d} holds a checkpoint: resume that run with run(), not as a lane")
+    stacked = _stack(*(opt.init(key, problem, config) for key in keys))
+    metas = [
+        {
+            "optimizer": opt.name,
+            "config": repr(config),
+            "dim": problem.dim,
+            "key": np.asarray(as_raw_key(key)).tolist(),
+        }
+        for key in keys
+    ]
+    histories: list[dict[str, list]] = [{k: [] for k in _HISTORY_FIELDS} for _ in keys]
+    steps, stops = [0] * n, [None] * n
+    cap = math.inf if max_evaluations is None else max_evaluations
+
+    unstacked: list[Any] = []
+
+    def lane(i: int) -> Any:  # the lanes' states apart, once they are final (one program)
+        if not unstacked:
+            unstacked.extend(_unstack(stacked))
+        return unstacked[i]
+
+    def save(i: int, final: bool = False) -> None:
+        last_save[i] = time.perf_counter()
+        if dirs[i] is None:
+            return
+        os.makedirs(dirs[i], exist_ok=True)
+        extra = {} if extras[i] is None else extras[i]()
+        record = {**metas[i], "step": steps[i], "history": histories[i], "extra": extra}
+        state = lane(i) if final else _unstack(stacked)[i]
+        save_state(os.path.join(dirs[i], CHECKPOINT_FILE), state, record)
+        if hooks[i] is not None:
+            hooks[i](histories[i])
+
+    t0 = time.perf_counter()
+    last_save = [t0] * n
+    while any(stop is None for stop in stops):
+        limits = [
+            min(block_steps, max_steps - steps[i]) if stops[i] is None else 0 for i in range(n)
+        ]
+        stacked, records = opt.run_lanes_block(
+            stacked,
+            problem,
+            config,
+            limits=limits,
+            block_steps=block_steps,
+            max_evaluations=max_evaluations,
+        )
+        wall = time.perf_counter() - t0
+        for i in range(n):
+            if stops[i] is not None:
+                continue
+            for metrics in records[i]:
+                steps[i] += 1
+                stopped = metrics.pop("stopped")
+                record = {"step": steps[i], **metrics, "wall_s": wall}
+                for k in _HISTORY_FIELDS:
+                    histories[i][k].append(record[k])
+                if stopped:
+                    stops[i] = "optimizer"
+                elif record["n_fev"] + record["n_gev"] >= cap:
+                    stops[i] = "max_evaluations"
+            if stops[i] is None and steps[i] >= max_steps:
+                stops[i] = "max_steps"
+            due = checkpoint_seconds is not None and (
+                time.perf_counter() - last_save[i] >= checkpoint_seconds
+            )
+            if stops[i] is None and due:
+                save(i)
+    outputs = []
+    for i in range(n):
+        save(i, final=True)
+        state = lane(i)
+        outputs.append(
+            RunOutput(
+                result=opt.result(state, problem, config),
+                state=state,
+                history=_history_arrays(histories[i]),
+                stop=stops[i],
+            )
+        )
+    return outputs
+
+
+@jax.jit
+def _stack(*states: Any) -> Any:
+    """States of one structure stacked along a new leading (lanes) axis, in one program."""
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
+
+
+@jax.jit
+def _unstack(stacked: Any) -> list[Any]:
+    """The lanes' states of a stack, in one program."""
+    n = jax.tree_util.tree_leaves(stacked)[0].shape[0]
+    return [jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], stacked) for i in range(n)]

@@ -75,6 +75,7 @@ __all__ = [
     "objective",
     "result",
     "run_block",
+    "run_lanes_block",
     "step",
     "tell",
 ]
@@ -445,3 +446,4 @@ _METHOD = build(
 name = _METHOD.name
 step, ask, tell, objective = _METHOD.step, _METHOD.ask, _METHOD.tell, _METHOD.objective
 metrics, make, run_block = _METHOD.metrics, _METHOD.make, _METHOD.run_block
+run_lanes_block = _METHOD.run_lanes_block

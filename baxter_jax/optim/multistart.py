@@ -99,6 +99,7 @@ __all__ = [
     "name",
     "result",
     "run_block",
+    "run_lanes_block",
     "step",
 ]
 
@@ -774,4 +775,4 @@ _METHOD = build(
 )
 name = _METHOD.name
 step, metrics, make = _METHOD.step, _METHOD.metrics, _METHOD.make
-run_block = _METHOD.run_block
+run_block, run_lanes_block = _METHOD.run_block, _METHOD.run_lanes_block
