@@ -404,3 +404,36 @@ def test_a_custom_move_and_box_with_a_reference(tmp_path):
     assert len(rows) == 1 + 8 * 100 + 1 and rows[0].startswith("t_s,q_S0_rad")
     with pytest.raises(ValueError, match="box: B_s0 must stay > 0"):
         _run("ga", ev, box=(np.r_[np.zeros(7), np.full(7, 2.4)], upper))
+
+
+@pytest.mark.parametrize("method", ["ga", "cmaes"])
+def test_seeds_as_lanes_write_the_folders_of_runs_alone(ev, tmp_path, method):
+    from baxter_jax.studies.optimization import optimize_lanes
+
+    options, budget = SMALL[method]
+    dirs = [tmp_path / f"seed{s}" for s in (0, 1)]
+    lanes = optimize_lanes(
+        method, "paper", [0, 1], budget, options=options, evaluator=ev, out_dirs=dirs
+    )
+    for seed, lane, folder in zip((0, 1), lanes, dirs, strict=True):
+        alone = _run(method, ev, seed=seed, out_dir=tmp_path / f"alone{seed}")
+        # the same run up to the batched program's last bits: same budget, same quality
+        assert lane["seed"] == seed and lane["complete"] and lane["stop"] == alone["stop"]
+        assert lane["evaluations"] == alone["evaluations"] and lane["steps"] == alone["steps"]
+        assert abs(lane["best_energy_J"] - alone["best_energy_J"]) < 0.01 * alone["best_energy_J"]
+        assert {p.name for p in folder.iterdir()} == {
+            p.name for p in (tmp_path / f"alone{seed}").iterdir()
+        }
+        stored = json.loads((folder / "best.json").read_text())
+        assert stored["B"] == lane["B"] and stored["seed"] == seed
+        config = json.loads((folder / "config.json").read_text())
+        assert config["run"]["seed"] == seed
+        # a lane's folder is a run's folder: resuming the finished run changes nothing
+        again = _run(method, ev, seed=seed, resume_dir=folder)
+        assert again["B"] == lane["B"] and again["evaluations"] == lane["evaluations"]
+    with pytest.raises(ValueError, match="distinct seeds"):
+        optimize_lanes(method, "paper", [1, 1], budget, options=options, evaluator=ev)
+    with pytest.raises(ValueError, match="already holds a run"):
+        optimize_lanes(
+            method, "paper", [0, 1], budget, options=options, evaluator=ev, out_dirs=dirs
+        )

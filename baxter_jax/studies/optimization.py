@@ -51,7 +51,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Hashable
+from collections.abc import Hashable, Sequence
 from typing import Any
 
 import jax
@@ -301,6 +301,178 @@ def optimize(
         ``trajectory.csv`` / ``trajectory.json`` (:func:`~baxter_jax.studies.export.export_trajectory`).
     """
     t_start = time.perf_counter()
+    run = _prepare(
+        method, preset, seed, budget, options, evaluator, box, reference, penalty_weight_J,
+        max_steps, checkpoint_every, checkpoint_seconds, block_steps,
+    )  # fmt: skip
+    claim = None
+    if resume_dir is not None:
+        resume_dir = os.fspath(resume_dir)
+        if out_dir is not None and os.path.abspath(os.fspath(out_dir)) != os.path.abspath(
+            resume_dir
+        ):
+            raise ValueError(f"--out {out_dir} and --resume {resume_dir} must be the same folder")
+        stored = read_run(resume_dir, "optimize")
+        _check_same_run(resume_dir, stored, run.identity)
+        out_dir = resume_dir
+    if out_dir is not None:
+        out_dir = os.fspath(out_dir)
+        claim = claim_results_dir(out_dir, "optimize", resume=resume_dir is not None)
+        if resume_dir is None:
+            stored = {"run": run.identity, "parts": []}
+    try:
+        run = dataclasses.replace(
+            run, out_dir=out_dir, stored=stored if out_dir is not None else None
+        )
+        start = _start(run, resuming=resume_dir is not None)
+        bar = ProgressBar(start.label, start.total) if progress else None
+
+        def callback(step: int, state: Any, record: dict[str, float]) -> bool:
+            if bar is not None:
+                bar.update(step, f"best {record['best_f']:.6f} J  evals {record['n_fev']}")
+            return record["n_fev"] + record["n_gev"] >= start.cap
+
+        if progress:
+            sys.stderr.write(f"{start.label}: compiling and evaluating the start points...\n")
+            sys.stderr.flush()
+        out = base.run(
+            METHODS[method],
+            jax.random.PRNGKey(seed),
+            start.problem,
+            run.config,
+            max_steps=start.steps,
+            callback=callback,
+            checkpoint_dir=start.ckpt,
+            checkpoint_every=checkpoint_every,
+            checkpoint_seconds=checkpoint_seconds,
+            checkpoint_extra=start.wall_so_far(t_start),
+            block_steps=block_steps,
+            max_evaluations=budget,
+            on_checkpoint=start.on_checkpoint,
+        )
+        if bar is not None:
+            bar.close()
+        return _finish(run, start, out, t_start)
+    finally:
+        if claim is not None:
+            claim.release()
+
+
+def optimize_lanes(
+    method: str,
+    preset: str,
+    seeds: Sequence[int],
+    budget: int | None = None,
+    *,
+    options: dict[str, Any] | None = None,
+    evaluator: Evaluator | None = None,
+    penalty_weight_J: float | None = None,
+    out_dirs: Sequence[str | os.PathLike[str] | None] | None = None,
+    checkpoint_seconds: float | None = DEFAULT_CHECKPOINT_SECONDS,
+    block_steps: int = DEFAULT_BLOCK_STEPS,
+) -> list[dict[str, Any]]:
+    """:func:`optimize` for several seeds at once, as lanes of one program
+    (:func:`baxter_jax.optim.run_lanes`); returns one ``best.json`` record per seed.
+
+    Each seed's folder (``out_dirs``, new folders or None) is what :func:`optimize` writes, and an
+    interrupted one resumes alone with ``optimize(..., resume_dir=folder)``. On a GPU the seeds
+    then cost about one run's time; each lane is its seed's run up to the rounding of the batched
+    program (on XLA:CPU it differs from the run alone in the last bits, so a lane may end on
+    another point, which is why `reproduce` uses lanes on GPUs only). ``wall_s`` is the lanes'
+    common wall time. No progress bar.
+    """
+    t_start = time.perf_counter()
+    seeds = list(seeds)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"optimize_lanes needs distinct seeds, got {seeds}")
+    dirs = [None if d is None else os.fspath(d) for d in (out_dirs or [None] * len(seeds))]
+    if len(dirs) != len(seeds):
+        raise ValueError(f"out_dirs has {len(dirs)} entries for {len(seeds)} seeds")
+    runs = []
+    for seed in seeds:
+        runs.append(
+            _prepare(
+                method,
+                preset,
+                seed,
+                budget,
+                options,
+                evaluator,
+                None,
+                None,
+                penalty_weight_J,
+                None,
+                0,
+                checkpoint_seconds,
+                block_steps,
+            )
+        )
+    claims = []
+    try:
+        for i, d in enumerate(dirs):
+            if d is not None:
+                claims.append(claim_results_dir(d, "optimize", resume=False))
+                runs[i] = dataclasses.replace(
+                    runs[i], out_dir=d, stored={"run": runs[i].identity, "parts": []}
+                )
+        starts = [_start(run, resuming=False) for run in runs]
+        outs = base.run_lanes(
+            METHODS[method],
+            [jax.random.PRNGKey(seed) for seed in seeds],
+            starts[0].problem,
+            runs[0].config,
+            max_steps=starts[0].steps,
+            checkpoint_dirs=[s.ckpt for s in starts],
+            checkpoint_seconds=checkpoint_seconds,
+            checkpoint_extras=[s.wall_so_far(t_start) for s in starts],
+            on_checkpoints=[s.on_checkpoint for s in starts],
+            block_steps=block_steps,
+            max_evaluations=budget,
+        )
+        return [
+            _finish(run, start, out, t_start)
+            for run, start, out in zip(runs, starts, outs, strict=True)
+        ]
+    finally:
+        for claim in claims:
+            claim.release()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Prepared:
+    """A validated run of :func:`optimize`: its settings, identity and (once claimed) folder."""
+
+    method: str
+    preset: str
+    seed: int
+    budget: int | None
+    config: Any
+    evaluator: Evaluator
+    formulation: Formulation
+    box: tuple[Any, Any] | None
+    reference: tuple[Any, Any] | None
+    max_steps: int | None
+    identity: dict[str, Any]
+    out_dir: str | None = None
+    stored: dict[str, Any] | None = None
+
+
+def _prepare(
+    method: str,
+    preset: str,
+    seed: int,
+    budget: int | None,
+    options: dict[str, Any] | None,
+    evaluator: Evaluator | None,
+    box: tuple[Any, Any] | None,
+    reference: tuple[Any, Any] | None,
+    penalty_weight_J: float | None,
+    max_steps: int | None,
+    checkpoint_every: int,
+    checkpoint_seconds: float | None,
+    block_steps: int,
+) -> _Prepared:
+    """Validate :func:`optimize`'s arguments; the effective config and the run's identity."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {tuple(METHODS)}")
     if preset not in PRESETS:
@@ -343,46 +515,10 @@ def optimize(
             **({"reference": list(reference)} if reference is not None else {}),
         }
     )
-
-    claim = None
-    if resume_dir is not None:
-        resume_dir = os.fspath(resume_dir)
-        if out_dir is not None and os.path.abspath(os.fspath(out_dir)) != os.path.abspath(
-            resume_dir
-        ):
-            raise ValueError(f"--out {out_dir} and --resume {resume_dir} must be the same folder")
-        stored = read_run(resume_dir, "optimize")
-        _check_same_run(resume_dir, stored, identity)
-        out_dir = resume_dir
-    if out_dir is not None:
-        out_dir = os.fspath(out_dir)
-        claim = claim_results_dir(out_dir, "optimize", resume=resume_dir is not None)
-        if resume_dir is None:
-            stored = {"run": identity, "parts": []}
-    try:
-        return _optimize_in(
-            out_dir,
-            stored if out_dir is not None else None,
-            method,
-            preset,
-            seed,
-            budget,
-            config,
-            evaluator,
-            formulation,
-            box,
-            reference,
-            max_steps,
-            resume_dir is not None,
-            checkpoint_every,
-            checkpoint_seconds,
-            block_steps,
-            progress,
-            t_start,
-        )
-    finally:
-        if claim is not None:
-            claim.release()
+    return _Prepared(
+        method, preset, int(seed), budget, config, evaluator, formulation, box, reference,
+        max_steps, identity,
+    )  # fmt: skip
 
 
 def _check_same_run(folder: str, stored: dict[str, Any], identity: dict[str, Any]) -> None:
@@ -399,37 +535,35 @@ def _check_same_run(folder: str, stored: dict[str, Any], identity: dict[str, Any
         raise ValueError(f"cannot resume {folder}: it is a different run ({details})")
 
 
-def _optimize_in(
-    out_dir: str | None,
-    stored: dict[str, Any] | None,
-    method: str,
-    preset: str,
-    seed: int,
-    budget: int | None,
-    config: Any,
-    evaluator: Evaluator,
-    formulation: Formulation,
-    box: tuple[Any, Any] | None,
-    reference: tuple[Any, Any] | None,
-    max_steps: int | None,
-    resuming: bool,
-    checkpoint_every: int,
-    checkpoint_seconds: float | None,
-    block_steps: int,
-    progress: bool,
-    t_start: float,
-) -> dict[str, Any]:
-    """The run of :func:`optimize` once its folder (if any) is claimed."""
-    problem = _problem(evaluator, formulation, box)
-    module = METHODS[method]
-    total = _total_steps(method, config)
-    steps = total if max_steps is None else min(total, max_steps)
-    ckpt = None if out_dir is None else os.path.join(out_dir, CHECKPOINT)
+@dataclasses.dataclass(frozen=True)
+class _Started:
+    """A run's problem, step counts and checkpoint folder, its config.json written."""
+
+    problem: base.BoxProblem
+    label: str
+    total: int
+    steps: int
+    cap: float
+    ckpt: str | None
+    wall_before: float
+    on_checkpoint: Any
+
+    def wall_so_far(self, t_start: float) -> Any:
+        """``() -> {"wall_s": ...}``: the wall time of every part of the run so far."""
+        return lambda: {"wall_s": self.wall_before + time.perf_counter() - t_start}
+
+
+def _start(run: _Prepared, resuming: bool) -> _Started:
+    """Before a run of :func:`optimize` (its folder, if any, claimed): write its config.json and
+    find how far an earlier part of it got."""
+    total = _total_steps(run.method, run.config)
+    steps = total if run.max_steps is None else min(total, run.max_steps)
+    ckpt = None if run.out_dir is None else os.path.join(run.out_dir, CHECKPOINT)
     wall_before = 0.0
-    cap = math.inf if budget is None else budget
+    cap = math.inf if run.budget is None else run.budget
     if ckpt is not None:
-        stored.setdefault("parts", []).append(run_info())
-        write_json_atomic(os.path.join(out_dir, "config.json"), stored)
+        run.stored.setdefault("parts", []).append(run_info())
+        write_json_atomic(os.path.join(run.out_dir, "config.json"), run.stored)
         saved = base.read_checkpoint(ckpt) if resuming and os.path.isdir(ckpt) else None
         if saved is not None:
             wall_before = float(saved["extra"].get("wall_s", 0.0))
@@ -438,41 +572,26 @@ def _optimize_in(
                 and saved["history"]["n_fev"][-1] + saved["history"]["n_gev"][-1] >= cap
             ):
                 steps = saved["step"]  # the budget ended it: reload, do not step again
-
-    label = f"{method}/{preset}/seed {seed}"
-    bar = ProgressBar(label, total) if progress else None
-
-    def wall_so_far() -> dict[str, float]:
-        return {"wall_s": wall_before + time.perf_counter() - t_start}
-
-    def callback(step: int, state: Any, record: dict[str, float]) -> bool:
-        if bar is not None:
-            bar.update(step, f"best {record['best_f']:.6f} J  evals {record['n_fev']}")
-        return record["n_fev"] + record["n_gev"] >= cap
-
-    if progress:
-        sys.stderr.write(f"{label}: compiling and evaluating the start points...\n")
-        sys.stderr.flush()
-    key = jax.random.PRNGKey(seed)
-    out = base.run(
-        module,
-        key,
-        problem,
-        config,
-        max_steps=steps,
-        callback=callback,
-        checkpoint_dir=ckpt,
-        checkpoint_every=checkpoint_every,
-        checkpoint_seconds=checkpoint_seconds,
-        checkpoint_extra=wall_so_far,
-        block_steps=block_steps,
-        max_evaluations=budget,
+    history_csv = None if run.out_dir is None else os.path.join(run.out_dir, "history.csv")
+    return _Started(
+        problem=_problem(run.evaluator, run.formulation, run.box),
+        label=f"{run.method}/{run.preset}/seed {run.seed}",
+        total=total,
+        steps=steps,
+        cap=cap,
+        ckpt=ckpt,
+        wall_before=wall_before,
         on_checkpoint=None
-        if out_dir is None
-        else lambda history: _write_history(os.path.join(out_dir, "history.csv"), history),
+        if history_csv is None
+        else lambda history: _write_history(history_csv, history),
     )
-    if bar is not None:
-        bar.close()
+
+
+def _finish(run: _Prepared, start: _Started, out: base.RunOutput, t_start: float) -> dict[str, Any]:
+    """After a run of :func:`optimize`: its report, best.json, history and trajectory."""
+    method, preset, seed, evaluator = run.method, run.preset, run.seed, run.evaluator
+    budget, reference, out_dir, cap = run.budget, run.reference, run.out_dir, start.cap
+    total, wall_before = start.total, start.wall_before
     result = out.result
     n_eval = result.n_fev + result.n_gev
     history = {k: np.asarray(v).tolist() for k, v in out.history.items()}
@@ -548,7 +667,7 @@ def _optimize_in(
     if out_dir is not None:
         _write_history(os.path.join(out_dir, "history.csv"), history)
         export_trajectory(
-            evaluator, B, C, os.path.join(out_dir, "trajectory"), label=f"{label}: best"
+            evaluator, B, C, os.path.join(out_dir, "trajectory"), label=f"{start.label}: best"
         )
         write_json_atomic(os.path.join(out_dir, "best.json"), best)
         if method == "multistart":
