@@ -370,3 +370,39 @@ def _ours_parameters() -> dict:
     from baxter_jax.physics.parametric import ModelParams
 
     return ModelParams.default().to_dict()
+
+
+def test_optimize_stage_runs_fresh_seeds_as_lanes_where_asked(tmp_path, monkeypatch):
+    # lanes = true (off by default): the GA's and CMA-ES's seeds of a preset go as lanes of one
+    # program (the multistart's would go one at a time), and every run still gets its own folder
+    # and record
+    monkeypatch.setenv("BAXTER_JAX_WORKERS", "1")
+    cfg = {
+        "name": "lanes",
+        "task": {"n_samples": 121},
+        "optimize": {
+            **TINY["optimize"],
+            "presets": ["paper"],
+            "methods": ["ga", "cmaes"],
+            "seeds": [0, 1],
+            "lanes": True,
+        },
+        "sensitivity": {"presets": []},
+        "stepsize": {"presets": []},
+        "simulation": {"run": False},
+        "identify": {"run": False},
+    }
+    results = reproduce.run_experiment(ex.from_dict(cfg), tmp_path / "run", progress=False)
+    runs = results["optimize_runs"]
+    assert {k: r["lanes"] for k, r in runs.items()} == {
+        f"paper/{m}/seed{s}": 2 for m in ("ga", "cmaes") for s in (0, 1)
+    }
+    ga = TINY["optimize"]["ga"]
+    for s in (0, 1):
+        assert runs[f"paper/ga/seed{s}"]["evaluations"] == ga["population_size"] * (
+            ga["max_generations"] + 1
+        )
+        folder = tmp_path / "run" / runs[f"paper/ga/seed{s}"]["folder"]
+        assert json.loads((folder / "best.json").read_text())["seed"] == s
+    with pytest.raises(ValueError, match="optimize.lanes"):
+        ex.from_dict({**cfg, "optimize": {**cfg["optimize"], "lanes": "sometimes"}})

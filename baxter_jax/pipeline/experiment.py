@@ -139,6 +139,8 @@ class NumericsConfig:
 class OptimizeConfig:
     """Presets x methods x seeds; ``budget`` (evaluations) None = each method's default.
 
+    ``lanes``: run the GA's and CMA-ES's fresh seeds of a preset as lanes of one program (off:
+    one at a time, each bitwise as alone on the CPU; docs/numerics.md says when lanes pay).
     ``ga``, ``cmaes``, ``multistart``: overrides of that method's ``Config`` fields.
     """
 
@@ -147,6 +149,7 @@ class OptimizeConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     budget: int | None = None
     penalty_weight_J: float = 100.0
+    lanes: bool = False
     ga: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     cmaes: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     multistart: Mapping[str, Any] = dataclasses.field(default_factory=dict)
@@ -168,6 +171,8 @@ class OptimizeConfig:
         if w <= 0:
             raise _fail("optimize.penalty_weight_J", f"must be > 0 J, got {w}")
         object.__setattr__(self, "penalty_weight_J", w)
+        if not isinstance(self.lanes, bool):
+            raise _fail("optimize.lanes", f"expected true or false, got {self.lanes!r}")
         for method in METHODS:
             options = getattr(self, method)
             if not isinstance(options, Mapping):

@@ -163,18 +163,38 @@ def optimize_run(run: _Run, preset: str, method: str, seed: int, **folder: Any) 
     (``folder``: ``out_dir=`` or ``resume_dir=``); benchmarks/optimize_runs.py times these."""
     from baxter_jax.studies.optimization import optimize
 
-    cfg = run.experiment.optimize
     return optimize(
-        method,
-        preset,
-        seed,
-        cfg.budget,
-        options=dict(getattr(cfg, method)),
-        evaluator=run.evaluator,
-        penalty_weight_J=cfg.penalty_weight_J,
-        progress=False,
-        **folder,
-    )
+        method, preset, seed, run.experiment.optimize.budget, progress=False,
+        **_stage_settings(run, method), **folder,
+    )  # fmt: skip
+
+
+def _stage_settings(run: _Run, method: str) -> dict[str, Any]:
+    """The optimize stage's options, evaluator and penalty weight of a method's runs."""
+    cfg = run.experiment.optimize
+    return {
+        "options": dict(getattr(cfg, method)),
+        "evaluator": run.evaluator,
+        "penalty_weight_J": cfg.penalty_weight_J,
+    }
+
+
+def optimize_lanes_run(
+    run: _Run, preset: str, method: str, seeds: list[int], out_dirs: list[Path]
+) -> list[dict[str, Any]]:
+    """Fresh runs of the optimize stage for several seeds as lanes of one program
+    (:func:`baxter_jax.studies.optimization.optimize_lanes`), with the experiment's budget."""
+    from baxter_jax.studies.optimization import optimize_lanes
+
+    return optimize_lanes(
+        method, preset, seeds, run.experiment.optimize.budget, out_dirs=out_dirs,
+        **_stage_settings(run, method),
+    )  # fmt: skip
+
+
+# The methods whose seeds run as lanes where [optimize] lanes is on: the multistart's batched
+# line searches under vmap run every lane until the slowest is done, so it gains nothing there.
+LANE_METHODS = ("ga", "cmaes")
 
 
 def _optimize(run: _Run) -> None:
@@ -197,12 +217,27 @@ def _optimize(run: _Run) -> None:
             r = done[key]
             bar.update(finished[0], f"{key}: {r['energy_J']:.4f} J in {r['wall_s']:.1f} s")
 
-    def one(unit: tuple[str, str, int]) -> None:
+    def folder_of(unit: tuple[str, str, int]) -> Path:
         preset, method, seed = unit
-        key = key_of(unit)
-        folder = run.out / "optimize" / preset / method / f"seed{seed}"
-        kwargs = {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
-        best = optimize_run(run, preset, method, seed, **kwargs)
+        return run.out / "optimize" / preset / method / f"seed{seed}"
+
+    def one(batch: tuple[tuple[str, str, int], ...]) -> None:
+        preset, method, seed = batch[0]
+        if len(batch) > 1:  # fresh runs, seeds as lanes
+            seeds = [u[2] for u in batch]
+            bests = optimize_lanes_run(run, preset, method, seeds, [folder_of(u) for u in batch])
+        else:
+            folder = folder_of(batch[0])
+            kwargs = (
+                {"resume_dir": folder} if holds_run(folder, "optimize") else {"out_dir": folder}
+            )
+            bests = [optimize_run(run, preset, method, seed, **kwargs)]
+        for unit, best in zip(batch, bests, strict=True):
+            finish(unit, best, len(batch))
+
+    def finish(unit: tuple[str, str, int], best: dict[str, Any], lanes: int) -> None:
+        preset, method, seed = unit
+        key, folder = key_of(unit), folder_of(unit)
         rec = run.record(best["B"], best["C"], key)
         with lock:
             done[key] = {
@@ -220,6 +255,7 @@ def _optimize(run: _Run) -> None:
                 "wall_s": best["wall_s"],
                 "reason": best["reason"],
                 "distinct_minima": len(best.get("minima", [])) or None,
+                "lanes": lanes,
                 "report": rec,
                 "folder": str(folder.relative_to(run.out)),
             }
@@ -230,9 +266,19 @@ def _optimize(run: _Run) -> None:
         if key_of(unit) in done:
             show(key_of(unit))
     todo = [u for u in units if key_of(u) not in done]
+    # Fresh runs of one preset and method go as lanes of one program where lanes are on; a run
+    # with a folder already (an interrupted one) resumes alone.
+    lanes = cfg.lanes
+    batches: dict[tuple[str, ...], list[tuple[str, str, int]]] = {}
+    for u in todo:
+        laned = lanes and u[1] in LANE_METHODS and not holds_run(folder_of(u), "optimize")
+        batches.setdefault(u[:2] if laned else u, []).append(u)
+    items = [tuple(b) for b in batches.values()]
     # Runs that share compiled programs run one after another; the others side by side.
-    groups = {u: program_group(u[1], u[0], run.evaluator, cfg.penalty_weight_J) for u in todo}
-    run_grouped(todo, groups.__getitem__, one)
+    groups = {
+        b: program_group(b[0][1], b[0][0], run.evaluator, cfg.penalty_weight_J) for b in items
+    }
+    run_grouped(items, groups.__getitem__, one)
     ordered = {key_of(u): done[key_of(u)] for u in units}  # the config's order, as one at a time
     done.clear()
     done.update(ordered)
