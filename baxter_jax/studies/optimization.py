@@ -375,10 +375,11 @@ def optimize_lanes(
     (:func:`baxter_jax.optim.run_lanes`); returns one ``best.json`` record per seed.
 
     Each seed's folder (``out_dirs``, new folders or None) is what :func:`optimize` writes, and an
-    interrupted one resumes alone with ``optimize(..., resume_dir=folder)``. On a GPU the seeds
-    then cost about one run's time; each lane is its seed's run up to the rounding of the batched
-    program (on XLA:CPU it differs from the run alone in the last bits, so a lane may end on
-    another point, which is why `reproduce` uses lanes on GPUs only). ``wall_s`` is the lanes'
+    interrupted one resumes alone with ``optimize(..., resume_dir=folder)``. On a GPU many seeds
+    then cost a few runs' time (32 CMA-ES seeds: 2.1 s instead of 13.3 s on one H100, programs
+    compiled); each lane is its seed's run up to the rounding of the batched program, which can
+    send a lane on another path (on XLA:CPU the last bits differ from the run alone; on a GPU
+    the run alone is not bitwise reproducible across programs either). ``wall_s`` is the lanes'
     common wall time. No progress bar.
     """
     t_start = time.perf_counter()
