@@ -1123,23 +1123,13 @@ def run(
     Returns:
         :class:`RunOutput`; stops early when the optimizer's own criterion fires.
     """
-    check_range("max_steps", max_steps, 0, None, integer=True)
+    _check_run_arguments(max_steps, block_steps, checkpoint_seconds, max_evaluations)
     check_range("checkpoint_every", checkpoint_every, 0, None, integer=True)
-    if checkpoint_seconds is not None:
-        check_range("checkpoint_seconds", checkpoint_seconds, 0.0, None)
-    check_range("block_steps", block_steps, 1, None, integer=True)
-    if max_evaluations is not None:
-        check_range("max_evaluations", max_evaluations, 1, None, integer=True)
     config = opt.Config() if config is None else config
     state = opt.init(key, problem, config)
     history: dict[str, list[float]] = {k: [] for k in _HISTORY_FIELDS}
     start, wall0 = 0, 0.0
-    meta = {
-        "optimizer": opt.name,
-        "config": repr(config),
-        "dim": problem.dim,
-        "key": np.asarray(as_raw_key(key)).tolist(),
-    }
+    meta = _run_meta(opt, config, problem, key)
     ckpt = None if checkpoint_dir is None else os.fspath(checkpoint_dir)
     if ckpt is not None:
         os.makedirs(ckpt, exist_ok=True)
@@ -1161,16 +1151,8 @@ def run(
     def save(step: int) -> None:
         nonlocal last_save
         last_save = time.perf_counter()
-        if ckpt is None:
-            return
-        extra = {} if checkpoint_extra is None else checkpoint_extra()
-        record = {**meta, "step": step, "history": history, "extra": extra}
-        save_state(os.path.join(ckpt, CHECKPOINT_FILE), state, record)
-        for name in _LEGACY_FILES:  # superseded by the file just written
-            if os.path.exists(os.path.join(ckpt, name)):
-                os.remove(os.path.join(ckpt, name))
-        if on_checkpoint is not None:
-            on_checkpoint(history)
+        if ckpt is not None:
+            _save_checkpoint(ckpt, state, meta, step, history, checkpoint_extra, on_checkpoint)
 
     advance = _block_runner(opt, problem, config, block_steps, max_evaluations)
     cap = math.inf if max_evaluations is None else max_evaluations
@@ -1192,10 +1174,7 @@ def run(
             )
             for j, metrics in enumerate(records):
                 step += 1
-                stopped = metrics.pop("stopped")
-                record = {"step": step, **metrics, "wall_s": wall}
-                for k in _HISTORY_FIELDS:
-                    history[k].append(record[k])
+                record, stopped = _record_step(history, step, metrics, wall)
                 if j + 1 == len(records) and (
                     due or (checkpoint_every and step % checkpoint_every == 0)
                 ):
@@ -1228,6 +1207,58 @@ def _history_arrays(history: Mapping[str, list]) -> dict[str, np.ndarray]:
     }
 
 
+def _check_run_arguments(
+    max_steps: int, block_steps: int, checkpoint_seconds: float | None, max_evaluations: int | None
+) -> None:
+    """The checks of :func:`run`'s and :func:`run_lanes`'s shared arguments."""
+    check_range("max_steps", max_steps, 0, None, integer=True)
+    if checkpoint_seconds is not None:
+        check_range("checkpoint_seconds", checkpoint_seconds, 0.0, None)
+    check_range("block_steps", block_steps, 1, None, integer=True)
+    if max_evaluations is not None:
+        check_range("max_evaluations", max_evaluations, 1, None, integer=True)
+
+
+def _run_meta(opt: Optimizer, config: Any, problem: BoxProblem, key: jax.Array) -> dict[str, Any]:
+    """A run's identity in its checkpoint, which a resume must match."""
+    return {
+        "optimizer": opt.name,
+        "config": repr(config),
+        "dim": problem.dim,
+        "key": np.asarray(as_raw_key(key)).tolist(),
+    }
+
+
+def _save_checkpoint(
+    ckpt: str,
+    state: Any,
+    meta: dict[str, Any],
+    step: int,
+    history: dict[str, list],
+    extra: Callable[[], dict[str, Any]] | None,
+    on_checkpoint: Callable[[dict[str, list]], None] | None,
+) -> None:
+    """Write a run's one checkpoint file (state, identity, step, history, ``extra()``)."""
+    record = {**meta, "step": step, "history": history, "extra": {} if extra is None else extra()}
+    save_state(os.path.join(ckpt, CHECKPOINT_FILE), state, record)
+    for name in _LEGACY_FILES:  # superseded by the file just written
+        if os.path.exists(os.path.join(ckpt, name)):
+            os.remove(os.path.join(ckpt, name))
+    if on_checkpoint is not None:
+        on_checkpoint(history)
+
+
+def _record_step(
+    history: dict[str, list], step: int, metrics: dict[str, Any], wall: float
+) -> tuple[dict[str, Any], bool]:
+    """Append one step's host metrics to a run's history: its record, and whether it stopped."""
+    stopped = metrics.pop("stopped")
+    record = {"step": step, **metrics, "wall_s": wall}
+    for k in _HISTORY_FIELDS:
+        history[k].append(record[k])
+    return record, stopped
+
+
 def run_lanes(
     opt: Optimizer,
     keys: Sequence[jax.Array],
@@ -1255,12 +1286,7 @@ def run_lanes(
     n = len(keys)
     if n < 1:
         raise ValueError("run_lanes needs at least one key")
-    check_range("max_steps", max_steps, 0, None, integer=True)
-    check_range("block_steps", block_steps, 1, None, integer=True)
-    if checkpoint_seconds is not None:
-        check_range("checkpoint_seconds", checkpoint_seconds, 0.0, None)
-    if max_evaluations is not None:
-        check_range("max_evaluations", max_evaluations, 1, None, integer=True)
+    _check_run_arguments(max_steps, block_steps, checkpoint_seconds, max_evaluations)
     if getattr(opt, "run_lanes_block", None) is None:
         raise TypeError(f"{getattr(opt, 'name', opt)!r} has no lanes block (made by build)")
     dirs = [None if d is None else os.fspath(d) for d in (checkpoint_dirs or [None] * n)]
@@ -1273,37 +1299,25 @@ def run_lanes(
         if d is not None and read_checkpoint(d) is not None:
             raise ValueError(f"{d} holds a checkpoint: resume that run with run(), not as a lane")
     stacked = _stack(*(opt.init(key, problem, config) for key in keys))
-    metas = [
-        {
-            "optimizer": opt.name,
-            "config": repr(config),
-            "dim": problem.dim,
-            "key": np.asarray(as_raw_key(key)).tolist(),
-        }
-        for key in keys
-    ]
+    metas = [_run_meta(opt, config, problem, key) for key in keys]
     histories: list[dict[str, list]] = [{k: [] for k in _HISTORY_FIELDS} for _ in keys]
     steps, stops = [0] * n, [None] * n
     cap = math.inf if max_evaluations is None else max_evaluations
 
-    unstacked: list[Any] = []
+    unstacked: list[Any] = []  # the current stack's lanes apart (one program), once asked for
 
-    def lane(i: int) -> Any:  # the lanes' states apart, once they are final (one program)
+    def lane(i: int) -> Any:
         if not unstacked:
             unstacked.extend(_unstack(stacked))
         return unstacked[i]
 
-    def save(i: int, final: bool = False) -> None:
+    def save(i: int) -> None:
         last_save[i] = time.perf_counter()
-        if dirs[i] is None:
-            return
-        os.makedirs(dirs[i], exist_ok=True)
-        extra = {} if extras[i] is None else extras[i]()
-        record = {**metas[i], "step": steps[i], "history": histories[i], "extra": extra}
-        state = lane(i) if final else _unstack(stacked)[i]
-        save_state(os.path.join(dirs[i], CHECKPOINT_FILE), state, record)
-        if hooks[i] is not None:
-            hooks[i](histories[i])
+        if dirs[i] is not None:
+            os.makedirs(dirs[i], exist_ok=True)
+            _save_checkpoint(
+                dirs[i], lane(i), metas[i], steps[i], histories[i], extras[i], hooks[i]
+            )
 
     t0 = time.perf_counter()
     last_save = [t0] * n
@@ -1319,16 +1333,14 @@ def run_lanes(
             block_steps=block_steps,
             max_evaluations=max_evaluations,
         )
+        unstacked.clear()
         wall = time.perf_counter() - t0
         for i in range(n):
             if stops[i] is not None:
                 continue
             for metrics in records[i]:
                 steps[i] += 1
-                stopped = metrics.pop("stopped")
-                record = {"step": steps[i], **metrics, "wall_s": wall}
-                for k in _HISTORY_FIELDS:
-                    histories[i][k].append(record[k])
+                record, stopped = _record_step(histories[i], steps[i], metrics, wall)
                 if stopped:
                     stops[i] = "optimizer"
                 elif record["n_fev"] + record["n_gev"] >= cap:
@@ -1342,7 +1354,7 @@ def run_lanes(
                 save(i)
     outputs = []
     for i in range(n):
-        save(i, final=True)
+        save(i)
         state = lane(i)
         outputs.append(
             RunOutput(
