@@ -1,7 +1,8 @@
 """Throughput of the amortized policy: inference plus the energy report of its trajectories.
 
     python benchmarks/learn.py [--config experiments/learn.toml] [--policy RESULTS_DIR]
-                               [--batches 10000,100000,1000000] [--refine 0,30] [--chunk N]
+                               [--batches 10000,100000,1000000] [--refine 0,30]
+                               [--refine-heads best,all] [--chunk N]
                                [--choice-samples 201,101] [--fallback 0.015625]
                                [--repeats 3] [--out DIR]
 
@@ -11,7 +12,8 @@ feasibility). Without refinement that is `learn.policy_report`: with K heads the
 candidates (feasible first, then the constrained objective) on `--choice-samples` samples (default
 the training's), and a second look on the fine grid for up to `--fallback` of the moves where the
 chosen head is not feasible at 1201 samples. `--refine R` adds rows of `learn.solver`: the head
-chosen at the training's samples, then R steps of projected Adam. The rows of one run share
+chosen at the training's samples, then R steps of projected Adam (`--refine-heads all`: every
+head refined, the best of them and their starts kept at 1201 samples). The rows of one run share
 their moves (the same keys), so their mean energies compare directly. All of it runs
 as `lax.map` over chunks of `--chunk` moves (default: the evaluator's chunk size for the
 device) inside one `jit`. Timed after a warm-up call (compile time reported apart), best of
@@ -46,6 +48,7 @@ def policy_rate(
     refine: int = 0,
     choice_samples: int | None = None,
     fallback: float = 0.0,
+    refine_heads: str = "best",
 ) -> dict:
     """Moves/s of policy + report for n moves in chunks of `chunk` (n rounded up to chunks)."""
     ev = learn.evaluator_for(config, params.N_SAMPLES)
@@ -56,6 +59,7 @@ def policy_rate(
             policy,
             learn.evaluator_for(config, config.train.n_samples),
             refine,
+            refine_heads=refine_heads,
             learning_rate=config.heldout.refine_learning_rate,
             penalty_weight_J=weight,
             final_evaluator=ev,
@@ -103,6 +107,7 @@ def policy_rate(
         "moves": moves,
         "heads": config.policy.heads,
         "refine_iterations": refine,
+        "refine_heads": refine_heads if refine else None,
         "choice_samples": choice_samples,
         "fallback_fraction": None if refine else fallback,
         "chunk": chunk,
@@ -121,6 +126,11 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", metavar="DIR", help="a `baxter-jax learn` results folder")
     parser.add_argument("--batches", default="10000,100000,1000000")
     parser.add_argument("--refine", default="0", help="refinement iterations per row, e.g. 0,30")
+    parser.add_argument(
+        "--refine-heads",
+        default="best",
+        help="for refined rows: 'best' (the chosen head), 'all' (every head), or 'best,all'",
+    )
     parser.add_argument("--chunk", type=int, help="moves per chunk (default: the evaluator's)")
     parser.add_argument(
         "--choice-samples",
@@ -149,14 +159,21 @@ def main(argv=None) -> int:
     batches = [int(float(b)) for b in args.batches.split(",")]
     choices = [int(c) for c in args.choice_samples.split(",")] if args.choice_samples else [None]
     refines = [int(r) for r in args.refine.split(",")]
-    for refine, choice, n in itertools.product(refines, choices, batches):
+    heads = args.refine_heads.split(",")
+    for which in heads:
+        if which not in learn.REFINE_HEADS:
+            parser.error(f"--refine-heads: expected {list(learn.REFINE_HEADS)}, got {which!r}")
+    for refine, which, choice, n in itertools.product(refines, heads, choices, batches):
         if refine and choice not in (None, config.train.n_samples):
             continue  # refinement rows choose at the training's samples
+        if not refine and which != heads[0]:
+            continue  # an unrefined row has no heads to refine: once
         row = policy_rate(
-            policy, net, config, n, chunk, args.repeats, refine, choice, args.fallback
+            policy, net, config, n, chunk, args.repeats, refine, choice, args.fallback, which
         )
         print(
-            f"{row['moves']:>9} moves, {refine} refinement steps, head chosen at "
+            f"{row['moves']:>9} moves, {refine} refinement steps"
+            f"{f' ({which} heads)' if refine else ''}, head chosen at "
             f"{row['choice_samples']} samples (chunk {row['chunk']}): "
             f"{row['moves_per_s']:.3e} moves/s, "
             f"{row['wall_s']:.3f} s, feasible {row['feasible_fraction']:.4f}, "

@@ -253,6 +253,7 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     B, _ = learn.solver(policy, learn.evaluator_for(loaded, loaded.train.n_samples))(net, move)
     np.testing.assert_allclose(np.asarray(B), rows[0]["B"], rtol=1e-6)
     assert summary["heldout"]["refined"]["iterations"] == 2
+    assert summary["heldout"]["refined"]["heads"] == "all"  # the default: every head refined
     won = summary["heldout"]["optimum_lane_won"]
     assert sum(won.values()) == 3 and "refined_policy" in won
     assert summary["heldout"]["timings_s"]["refined_policy_and_report_per_move"] > 0
@@ -444,6 +445,53 @@ def test_solver_refines_any_batch_shape_and_one_head_is_the_policy():
     u_B, u_C = learn.box_units(B1, C1, moves.t_final_s, "hull")
     assert np.all((np.asarray(u_B) >= -1e-4) & (np.asarray(u_B) <= 1 + 1e-4))
     assert np.all((np.asarray(u_C) >= 0) & (np.asarray(u_C) <= 1))
+
+
+def test_solver_refining_every_head_keeps_the_best_of_the_heads_and_their_refinements():
+    """refine_heads="all" against one head at a time: each head refined alone (projected Adam is
+    per lane), the 2K candidates ranked in numpy at the final grid; never worse than refining
+    the chosen head only, whose two candidates are among them."""
+    config = heads_config(3)
+    policy = learn.policy_of(config)
+    ev = learn.evaluator_for(config, config.train.n_samples)
+    final = learn.evaluator_for(config, 101)
+    net = noisy_net(policy, 40, scale=1.0)
+    moves = config.moves.sample(jax.random.PRNGKey(41), 12, jnp.float32)
+    kw = {"learning_rate": 0.02, "final_evaluator": final}
+    B, C = jax.jit(learn.solver(policy, ev, 15, refine_heads="all", **kw))(net, moves)
+    assert B.shape == C.shape == (12, 7)
+    u = np.asarray(policy.to_units(policy.raw_candidates(net, moves)))  # (12, 3, 14)
+    alone = jax.jit(lambda v: learn.projected_adam(ev, v, moves, 15, learning_rate=0.02))
+    refined = np.stack([np.asarray(alone(jnp.asarray(u[:, k]))) for k in range(3)], axis=1)
+    candidates = jnp.asarray(np.concatenate([u, refined], axis=1))  # (12, 6, 14)
+    t_f = moves.t_final_s[:, None]
+    B_c, C_c = learn.box_coefficients(candidates[..., :7], candidates[..., 7:], t_f, "hull")
+    lanes = Move(moves.start_deg[:, None], moves.end_deg[:, None], t_f)
+    report = jax.jit(final.report)(B_c, C_c, lanes)
+    f = np.asarray(constrained_objective(report, params.PENALTY_WEIGHT_J))
+    ok = np.asarray(report.feasible)
+    pick = ranked_best(f, ok)
+    assert np.any(pick >= 3) and len(set((pick % 3).tolist())) > 1  # refinements of several heads
+    # the same candidate (the nearest of the 6), equal to float32 rounding over 15 Adam steps
+    x, x_c = np.concatenate([B, C], -1), np.concatenate([B_c, C_c], -1)
+    nearest = np.argmin(np.abs(np.log(x_c / x[:, None])).max(-1), axis=1)
+    np.testing.assert_array_equal(nearest, pick)
+    np.testing.assert_allclose(x, x_c[np.arange(12), pick], rtol=5e-4)
+    # the chosen head refined alone is never ranked above it
+    B1, C1 = jax.jit(learn.solver(policy, ev, 15, **kw))(net, moves)
+    r_all, r_one = (jax.jit(final.report)(b, c, moves) for b, c in ((B, C), (B1, C1)))
+    key = [
+        (~np.asarray(r.feasible)) * learn.INFEASIBLE_J
+        + np.asarray(constrained_objective(r, params.PENALTY_WEIGHT_J))
+        for r in (r_all, r_one)
+    ]
+    assert np.all(key[0] <= key[1] * (1 + 1e-6)), key
+    with pytest.raises(
+        ValueError, match=r"refine_heads must be one of \['all', 'best'\], got 'some'"
+    ):
+        learn.solver(policy, ev, 15, refine_heads="some")
+    with pytest.raises(ValueError, match=r"heldout\.refine_heads"):
+        learn.HeldoutConfig(refine_heads="some")
 
 
 def test_learn_valleys_groups_moves_by_their_far_coordinates(tmp_path):

@@ -81,9 +81,10 @@ def run(args: argparse.Namespace) -> int:
     )
     if "refined" in h:
         r = h["refined"]
+        which = "every head" if r.get("heads") == "all" else "the chosen head"
         log(
-            f"refined by {r['iterations']} projected-Adam steps: mean gap {gap(r)}, feasible "
-            f"on {r['feasible']}/{h['moves']}"
+            f"refined by {r['iterations']} projected-Adam steps ({which}): mean gap {gap(r)}, "
+            f"feasible on {r['feasible']}/{h['moves']}"
         )
     if args.json:
         print(json.dumps({"out": str(folder), **summary}, indent=1))

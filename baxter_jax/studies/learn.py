@@ -126,6 +126,7 @@ T_REFERENCE_S = params.T_FINAL_S  # the duration the study's box was made for
 BOXES = ("normalized", "study", "hull")
 OUTPUTS = ("clip", "sigmoid")
 MOVE_GRADIENTS = ("normalized", "raw")
+REFINE_HEADS = ("all", "best")  # refine every head and keep the best, or the chosen head only
 ACTIVATIONS: dict[str, Callable[[Array], Array]] = {
     "silu": jax.nn.silu,
     "tanh": jnp.tanh,
@@ -342,7 +343,8 @@ class HeldoutConfig(_Section):
     on the constrained objective; learning_rate: Adam step in units of the box width;
     reference_moves: the first k held-out moves also solved by the project's multistart;
     box_comparison_moves: moves at each of t_f = t_final_min_s and t_final_max_s solved in every
-    box of ``BOXES`` (0 skips it).
+    box of ``BOXES`` (0 skips it); refine_iterations, refine_learning_rate, refine_heads: the
+    refined policy that is judged beside the policy alone (:func:`solver`; 0 iterations: none).
     """
 
     SECTION: ClassVar[str] = "heldout"
@@ -355,6 +357,7 @@ class HeldoutConfig(_Section):
     box_comparison_moves: int = 16
     refine_iterations: int = 100
     refine_learning_rate: float = 0.01
+    refine_heads: str = "all"
 
     def __post_init__(self) -> None:
         w = self._where
@@ -369,6 +372,7 @@ class HeldoutConfig(_Section):
         _int(w("box_comparison_moves"), self.box_comparison_moves, 0)
         _int(w("refine_iterations"), self.refine_iterations, 0)
         _float(w("refine_learning_rate"), self.refine_learning_rate, 0.0, 1.0)
+        _choice(w("refine_heads"), self.refine_heads, REFINE_HEADS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1082,6 +1086,7 @@ def solver(
     evaluator: Evaluator,
     refine_iterations: int = 0,
     *,
+    refine_heads: str = "best",
     learning_rate: float = 0.01,
     penalty_weight_J: float = params.PENALTY_WEIGHT_J,
     final_evaluator: Evaluator | None = None,
@@ -1097,26 +1102,44 @@ def solver(
     trade). Candidates are ranked feasible first, then by the constrained objective.
     ``final_evaluator`` (e.g. 1201 samples): the refined trajectory is kept only where it ranks
     above the one it started from under it (a refinement on 201-sample gradients can end a
-    hair beyond a limit that only the finer samples see). Pure: jit it, vmap it."""
+    hair beyond a limit that only the finer samples see).
+
+    ``refine_heads="all"`` (K heads): every head is refined, all K at once, and the best of the
+    K heads and their K refinements is kept (ranked under ``final_evaluator``, else
+    ``evaluator``): K times the refinement's cost, and a move whose chosen head sits in a
+    worse valley than another head's gets that valley's refinement (docs/learning.md measures
+    it). Pure: jit it, vmap it."""
+    if refine_heads not in REFINE_HEADS:
+        raise ValueError(f"refine_heads must be one of {list(REFINE_HEADS)}, got {refine_heads!r}")
     box = policy.config.box
+
+    def refine(u0: Array, move: Move) -> Array:
+        return projected_adam(
+            evaluator,
+            u0,
+            move,
+            refine_iterations,
+            box=box,
+            learning_rate=learning_rate,
+            penalty_weight_J=penalty_weight_J,
+        )
 
     def solve(net: Any, move: Move) -> tuple[Array, Array]:
         u = policy.to_units(policy.raw_candidates(net, move))  # (..., K, 14)
+        if refine_iterations and refine_heads == "all" and policy.config.heads > 1:
+            u0 = jax.lax.stop_gradient(u)
+            both = jnp.concatenate([u0, refine(u0, _head_lanes(move))], axis=-2)  # (..., 2K, 14)
+            ranking = final_evaluator or evaluator
+            pick = _best_head(ranking, both, move, box, penalty_weight_J)
+            u = jnp.take_along_axis(both, pick[..., None, None], axis=-2)[..., 0, :]
+            return box_coefficients(u[..., :N], u[..., N:], move.t_final_s, box)
         if policy.config.heads > 1:
             best = _best_head(evaluator, u, move, box, penalty_weight_J)
             u = jnp.take_along_axis(u, best[..., None, None], axis=-2)
         u = u[..., 0, :]
         if refine_iterations:
             u0 = jax.lax.stop_gradient(u)
-            u = projected_adam(
-                evaluator,
-                u0,
-                move,
-                refine_iterations,
-                box=box,
-                learning_rate=learning_rate,
-                penalty_weight_J=penalty_weight_J,
-            )
+            u = refine(u0, move)
             if final_evaluator is not None:
                 both = jnp.stack([u0, u], axis=-2)
                 pick = _best_head(final_evaluator, both, move, box, penalty_weight_J)
@@ -1372,6 +1395,7 @@ def evaluate_heldout(
                 policy,
                 grad_ev,
                 refine_iterations,
+                refine_heads=h.refine_heads,
                 learning_rate=h.refine_learning_rate,
                 penalty_weight_J=weight,
                 final_evaluator=final_ev,
@@ -1498,6 +1522,7 @@ def evaluate_heldout(
         judged("refined", B_r, C_r, report_r)
         stats["refined"].update(
             iterations=h.refine_iterations,
+            heads=h.refine_heads if k > 1 else "best",
             learning_rate=h.refine_learning_rate,
             gradient_samples=config.train.n_samples,
         )
