@@ -191,6 +191,16 @@ def test_distillation_regresses_on_solutions_from_the_box_centre_and_resumes(tmp
     assert float(regress(after["net"], moves, jnp.asarray(targets["u"]))) < before
 
 
+def load_benchmark(name: str):
+    """A script of benchmarks/ as a module (they are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def write_tiny_toml(path: Path) -> Path:
     text = (ROOT / "experiments" / "learn.toml").read_text()
     text = text[: text.index("[quick]")] + (
@@ -259,6 +269,15 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     assert summary["heldout"]["timings_s"]["refined_policy_and_report_per_move"] > 0
     assert main(["learn", str(config), "--quick", "--out", str(out)]) == 2  # not overwritten
     assert "already holds a run; continue it with --resume" in capsys.readouterr().err
+    # benchmarks/learn_refine.py judges the run's refinement again: its own row reproduces it
+    refine = load_benchmark("learn_refine")
+    argv = ["--policy", str(out), "--refine", "2", "--out", str(tmp_path / "r.json")]
+    assert refine.main(argv) == 0
+    record = json.loads((tmp_path / "r.json").read_text())
+    by_heads = {row["refine_heads"]: row for row in record["rows"]}
+    assert by_heads["all"]["max_rel_diff_to_the_runs_refined_energy"] <= 1e-6
+    for row in record["rows"]:  # gaps to the best point known, these variants among them
+        assert row["gap_median_percent"] >= 0.0 and row["moves"] == 3
 
 
 def test_config_validation_names_the_key(tmp_path):
@@ -497,13 +516,7 @@ def test_solver_refining_every_head_keeps_the_best_of_the_heads_and_their_refine
 def test_learn_valleys_groups_moves_by_their_far_coordinates(tmp_path):
     """benchmarks/learn_valleys.py on held-out rows built with known distances: move i has i of
     its 14 unit coordinates 0.3 of the box away from the optimum's, the others 0.05."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "learn_valleys", ROOT / "benchmarks" / "learn_valleys.py"
-    )
-    valleys = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(valleys)
+    valleys = load_benchmark("learn_valleys")
     config = learn.LearnConfig()
     (tmp_path / "config.json").write_text(json.dumps({"config": config.to_dict()}))
     rows = []
