@@ -15,15 +15,13 @@ training's samples without fallback is the run's own choice (its ``energy_J``, c
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from baxter_jax import Move, learn, params
+from baxter_jax import learn, params
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import write_json_atomic
 
@@ -38,13 +36,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", help="write the record here (JSON)")
     args = parser.parse_args(argv)
     policy, net, config = learn.load_policy(args.policy)
-    rows_in = json.loads((Path(args.policy) / "heldout.json").read_text())
-    dtype = jnp.dtype(config.dtype)
-    moves = Move(
-        jnp.asarray([r["start_deg"] for r in rows_in], dtype),
-        jnp.asarray([r["end_deg"] for r in rows_in], dtype),
-        jnp.asarray([r["t_final_s"] for r in rows_in], dtype),
-    )
+    rows_in, moves = learn.load_heldout(args.policy, jnp.dtype(config.dtype))
     optimum = np.array([r["optimum_energy_J"] for r in rows_in], float)
     optimum_ok = np.array([r["optimum_feasible"] for r in rows_in], bool)
     own = np.array([r["energy_J"] for r in rows_in], float)

@@ -19,16 +19,14 @@ optimum on. The row of the run's own settings (its ``heldout.refine_*``) reprodu
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from baxter_jax import Move, learn, params
+from baxter_jax import learn, params
 from baxter_jax.util.info import run_info
 from baxter_jax.util.io import write_json_atomic
 
@@ -52,13 +50,7 @@ def main(argv=None) -> int:
         if which not in learn.REFINE_HEADS:
             parser.error(f"--heads: expected {list(learn.REFINE_HEADS)}, got {which!r}")
     policy, net, config = learn.load_policy(args.policy)
-    rows_in = json.loads((Path(args.policy) / "heldout.json").read_text())
-    dtype = jnp.dtype(config.dtype)
-    moves = Move(
-        jnp.asarray([r["start_deg"] for r in rows_in], dtype),
-        jnp.asarray([r["end_deg"] for r in rows_in], dtype),
-        jnp.asarray([r["t_final_s"] for r in rows_in], dtype),
-    )
+    rows_in, moves = learn.load_heldout(args.policy, jnp.dtype(config.dtype))
     recorded = np.array([r["optimum_energy_J"] for r in rows_in], float)
     recorded_ok = np.array([r["optimum_feasible"] for r in rows_in], bool)
     grad_ev = learn.evaluator_for(config, config.train.n_samples)

@@ -91,6 +91,7 @@ __all__ = [
     "INSIDE_MARGIN",
     "MOVE_GRADIENTS",
     "OUTPUTS",
+    "REFINE_HEADS",
     "T_REFERENCE_S",
     "HeldoutConfig",
     "LearnConfig",
@@ -108,6 +109,7 @@ __all__ = [
     "evaluator_for",
     "heldout_moves",
     "load_config",
+    "load_heldout",
     "load_policy",
     "normalized_move_loss",
     "optimize_moves",
@@ -1365,6 +1367,18 @@ def load_policy(folder: str | os.PathLike[str]) -> tuple[Policy, Any, LearnConfi
     policy = policy_of(config)
     net = load_state(folder / "params.npz", policy.init(jax.random.PRNGKey(0), _jdtype(config)))
     return policy, net, config
+
+
+def load_heldout(folder: str | os.PathLike[str], dtype: Any) -> tuple[list[dict[str, Any]], Move]:
+    """(rows, moves) of a results folder's ``heldout.json``: its rows as written, and their
+    moves (n,) in ``dtype``, in the rows' order."""
+    import json
+
+    rows = json.loads((Path(folder) / "heldout.json").read_text())
+    moves = Move(
+        *(jnp.asarray([r[k] for r in rows], dtype) for k in ("start_deg", "end_deg", "t_final_s"))
+    )
+    return rows, moves
 
 
 def heldout_moves(config: LearnConfig) -> Move:
