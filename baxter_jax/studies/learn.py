@@ -1108,9 +1108,10 @@ def solver(
 
     ``refine_heads="all"`` (K heads): every head is refined, all K at once, and the best of the
     K heads and their K refinements is kept (ranked under ``final_evaluator``, else
-    ``evaluator``): K times the refinement's cost, and a move whose chosen head sits in a
-    worse valley than another head's gets that valley's refinement (docs/learning.md measures
-    it). Pure: jit it, vmap it."""
+    ``evaluator``): K times the gradient steps and 2K candidates ranked (34 times the time of
+    the chosen head's refinement with 16 heads on an H200), and a move whose chosen head sits
+    in a worse valley than another head's gets that valley's refinement (docs/learning.md
+    measures both). Pure: jit it, vmap it."""
     if refine_heads not in REFINE_HEADS:
         raise ValueError(f"refine_heads must be one of {list(REFINE_HEADS)}, got {refine_heads!r}")
     box = policy.config.box
