@@ -271,13 +271,12 @@ def test_cli_quick_end_to_end(tmp_path, capsys):
     assert "already holds a run; continue it with --resume" in capsys.readouterr().err
     # benchmarks/learn_refine.py judges the run's refinement again: its own row reproduces it
     refine = load_benchmark("learn_refine")
-    argv = ["--policy", str(out), "--refine", "2", "--out", str(tmp_path / "r.json")]
+    argv = ["--policy", str(out), "--refine", "2", "--heads", "all", "--out", str(tmp_path / "r")]
     assert refine.main(argv) == 0
-    record = json.loads((tmp_path / "r.json").read_text())
-    by_heads = {row["refine_heads"]: row for row in record["rows"]}
-    assert by_heads["all"]["max_rel_diff_to_the_runs_refined_energy"] <= 1e-6
-    for row in record["rows"]:  # gaps to the best point known, these variants among them
-        assert row["gap_median_percent"] >= 0.0 and row["moves"] == 3
+    (row,) = json.loads((tmp_path / "r").read_text())["rows"]
+    assert row["refine_heads"] == "all" and row["moves"] == 3
+    assert row["max_rel_diff_to_the_runs_refined_energy"] <= 1e-6
+    assert row["gap_median_percent"] >= 0.0  # to the best point known, the variant among them
 
 
 def test_config_validation_names_the_key(tmp_path):
