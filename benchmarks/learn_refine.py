@@ -77,9 +77,11 @@ def main(argv=None) -> int:
     for _, _, energy, ok, _ in variants:
         best = np.minimum(best, np.where(ok, energy, np.inf))
     best_ok = np.isfinite(best)
+    reference = np.where(best_ok, best, np.nan)
     rows = []
     for steps, which, energy, ok, wall in variants:
-        gap = 100.0 * (energy[ok] - best[ok]) / best[ok]
+        # over the moves where the variant is feasible (no number where it is nowhere)
+        stats = learn._gap_stats(100.0 * (energy - reference) / reference, ok, best_ok)
         row = {
             "refine_iterations": steps,
             "refine_heads": which,
@@ -87,10 +89,10 @@ def main(argv=None) -> int:
             "feasible": int(ok.sum()),
             "missed_where_best_feasible": np.flatnonzero(best_ok & ~ok).tolist(),
             "below_recorded_optimum": int(np.sum(ok & recorded_ok & (energy < recorded))),
-            "gap_mean_percent": float(np.mean(gap)),
-            "gap_median_percent": float(np.median(gap)),
-            "gap_p90_percent": float(np.percentile(gap, 90)),
-            "gap_max_percent": float(np.max(gap)),
+            "gap_mean_percent": stats["mean_gap_percent"],
+            "gap_median_percent": stats["median_gap_percent"],
+            "gap_p90_percent": stats["p90_gap_percent"],
+            "gap_max_percent": stats["max_gap_percent"],
             "wall_s_incl_compile": wall,
         }
         if (
@@ -103,11 +105,15 @@ def main(argv=None) -> int:
                 np.max(np.abs(energy - own) / own)
             )
         rows.append(row)
+        gaps = (
+            "no move feasible"
+            if row["gap_mean_percent"] is None
+            else f"gap mean {row['gap_mean_percent']:.3f} % (median {row['gap_median_percent']:.3f}"
+            f", p90 {row['gap_p90_percent']:.2f}, max {row['gap_max_percent']:.2f})"
+        )
         print(
-            f"{steps} steps, {which} heads: feasible {row['feasible']}/{row['moves']}, gap mean "
-            f"{row['gap_mean_percent']:.3f} % (median {row['gap_median_percent']:.3f}, p90 "
-            f"{row['gap_p90_percent']:.2f}, max {row['gap_max_percent']:.2f}), below the recorded "
-            f"optimum on {row['below_recorded_optimum']}, {wall:.1f} s",
+            f"{steps} steps, {which} heads: feasible {row['feasible']}/{row['moves']}, {gaps}, "
+            f"below the recorded optimum on {row['below_recorded_optimum']}, {wall:.1f} s",
             file=sys.stderr,
         )
     record = {
