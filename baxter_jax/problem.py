@@ -177,35 +177,39 @@ def check_box(box: tuple[Any, Any]) -> tuple[np.ndarray, np.ndarray]:
     return lower, upper
 
 
-# The objective functions of each evaluator, one pair per (penalty, chunk sizes): problems that
+# The objective functions of each evaluator, one set per (penalty, chunk sizes): problems that
 # differ only in their box share them, so the optimizers' jitted steps (cached per problem
 # structure, with the box a traced input, see `optim.base.problem_jit`) compile once for all
 # such problems ('paper' and 'paper-t5', a strict problem's relaxation, boxes of one's own).
-_FUNCTIONS: weakref.WeakKeyDictionary[Evaluator, dict[tuple[Any, ...], tuple[Any, Any]]] = (
+_FUNCTIONS: weakref.WeakKeyDictionary[Evaluator, dict[tuple[Any, ...], _Functions]] = (
     weakref.WeakKeyDictionary()
 )
 
 
-def _objective_functions(
-    evaluator: Evaluator, formulation: Formulation, size: int, grad_size: int
-) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
-    """``fun`` and ``value_and_grad`` of :func:`make_problem` (cached per evaluator). The
-    objective reads only whether the formulation penalizes and its weight, so formulations equal
-    in those share one pair."""
-    weight = formulation.penalty_weight_J if formulation.penalized else None
-    cached = _FUNCTIONS.setdefault(evaluator, {})
-    key = (weight, size, grad_size)
-    if key in cached:
-        return cached[key]
+@dataclasses.dataclass(frozen=True)
+class _Functions:
+    """The batched objective functions of one (evaluator, penalty, chunk sizes): ``fun`` and
+    ``value_and_grad`` of the problem, and for a penalized one ``staged``, the pair
+    ``(fun(x, relaxed), value_and_grad(x, relaxed))`` of both stages of a two-stage run."""
 
-    def single(x: Array, gradient: bool = False) -> Array:
-        return objective(evaluator, formulation, x, gradient=gradient)
+    fun: Callable[[Array], Array]
+    value_and_grad: Callable[[Array], tuple[Array, Array]]
+    staged: tuple[Callable[..., Array], Callable[..., tuple[Array, Array]]] | None
+
+
+def _batched(
+    evaluator: Evaluator, single: Callable[[Array, bool], Array], size: int, grad_size: int
+) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
+    """``fun`` (n, 14) -> (n,) and ``value_and_grad`` of one point's objective ``single(x,
+    gradient)``, each chunked (:func:`_chunked`); the gradient in the evaluator's mode."""
 
     def differentiated(x: Array) -> Array:
-        return single(x, gradient=True)
+        return single(x, True)
 
     def fun(x: Array) -> Array:
-        return _chunked(lambda xs: (jax.vmap(single)(xs),), x, size, evaluator.mesh)[0]
+        return _chunked(
+            lambda xs: (jax.vmap(lambda y: single(y, False))(xs),), x, size, evaluator.mesh
+        )[0]
 
     if evaluator.grad_mode == "forward":  # jacfwd over the 14 variables: no stored residuals
 
@@ -219,8 +223,51 @@ def _objective_functions(
     def value_and_grad(x: Array) -> tuple[Array, Array]:
         return _chunked(jax.vmap(single_value_and_grad), x, grad_size, evaluator.mesh)
 
-    cached[key] = fun, value_and_grad
     return fun, value_and_grad
+
+
+def _objective_functions(
+    evaluator: Evaluator, formulation: Formulation, size: int, grad_size: int
+) -> _Functions:
+    """The functions of :func:`make_problem` (cached per evaluator). The objective reads only
+    whether the formulation penalizes and its weight, so formulations equal in those share one
+    set."""
+    weight = formulation.penalty_weight_J if formulation.penalized else None
+    cached = _FUNCTIONS.setdefault(evaluator, {})
+    key = (weight, size, grad_size)
+    if key in cached:
+        return cached[key]
+
+    def single(x: Array, gradient: bool) -> Array:
+        return objective(evaluator, formulation, x, gradient=gradient)
+
+    staged = None
+    if weight is not None:
+        # Both stages of a two-stage run in one traced function: the energy, plus the penalty
+        # unless `relaxed` (a traced bool; the penalty under `lax.cond`, so the relaxed stage
+        # neither computes it nor differentiates it). `energy + 0` is the energy, so each stage
+        # is its own problem's objective; XLA may fuse the program otherwise, so its values and
+        # gradients equal that problem's to rounding (tested), not always bit for bit.
+        def staged_single(x: Array, gradient: bool, relaxed: Array) -> Array:
+            report = evaluator.report(*split(x), gradient=gradient)
+            extra = jax.lax.cond(
+                relaxed,
+                lambda r: jnp.zeros_like(r.energy_J),
+                lambda r: penalty(r, weight),
+                report,
+            )
+            return report.energy_J + extra
+
+        def stage(relaxed: Array) -> tuple[Callable[[Array], Array], Callable[..., Any]]:
+            return _batched(evaluator, lambda y, g: staged_single(y, g, relaxed), size, grad_size)
+
+        staged = (
+            lambda x, relaxed: stage(relaxed)[0](x),
+            lambda x, relaxed: stage(relaxed)[1](x),
+        )
+
+    cached[key] = _Functions(*_batched(evaluator, single, size, grad_size), staged)
+    return cached[key]
 
 
 def make_problem(
@@ -262,7 +309,7 @@ def make_problem(
     size = int(chunk_size or evaluator.chunk_size)
     grad_size = int(grad_chunk_size or evaluator.grad_chunk_size)
 
-    fun, value_and_grad = _objective_functions(evaluator, formulation, size, grad_size)
+    functions = _objective_functions(evaluator, formulation, size, grad_size)
     lower, upper = formulation.bounds() if box is None else check_box(box)
     relaxation = None
     if formulation.penalized:  # the same box without the penalty: the energy alone ('paper')
@@ -272,11 +319,12 @@ def make_problem(
     return BoxProblem(
         lower,
         upper,
-        fun,
-        value_and_grad=value_and_grad,
+        functions.fun,
+        value_and_grad=functions.value_and_grad,
         scale=SCALE,
         names=VARIABLE_NAMES,
         compiler_options=cpu_compiler_options(evaluator.backend),
         relaxation=relaxation,
+        staged=functions.staged,
         dtype=evaluator.dtype,
     )

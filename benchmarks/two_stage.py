@@ -1,17 +1,19 @@
-"""What a two-stage run's block program costs to trace and compile, against the same run without
-its relaxation stage.
+"""What a two-stage run's block program costs to trace and compile: both stages as one staged
+objective, both under ``by_phase``'s cond, and the run without its relaxation stage.
 
     python benchmarks/two_stage.py [--methods multistart,cmaes] [--out FILE.json]
 
 On ``strict`` a run starts on the problem's relaxation (the energy alone) and then goes on with
-the problem itself; ``optim.base.by_phase`` puts both stages of a block under one ``lax.cond``,
-so the block program holds the relaxation's objective, the strict one, and (the multistart) the
-strict gradient of the restart between them. For each method, one short run (4 steps, blocks of
-2, float32; small populations: the program's size does not depend on them much) on the strict
-problem, then the same run with ``problem.relaxation`` removed, each in its own fresh programs
-(no persistent cache), recording the seconds of tracing, lowering and XLA compilation summed
-over the run and those of its largest compilation. One JSON record (rows, device, versions,
-command).
+the problem itself. The problem's staged functions (``BoxProblem.staged``) give both stages as
+one traced function, so the block program holds one copy of the objective for both (and, the
+multistart, the strict gradient of the restart); without them ``optim.base.by_phase`` puts each
+stage under one ``lax.cond``, a copy of the objective per stage. For each method, one short run
+(4 steps, blocks of 2, float32; small populations: the program's size does not depend on them
+much) on the strict problem ("two"), the same run with the staged functions removed ("two, by
+phase"), and with the relaxation removed ("one"), each in its own fresh programs (no persistent
+cache), recording the seconds of tracing, lowering and XLA compilation summed over the run and
+those of its largest compilation. The first run also compiles the small op-by-op programs that
+the later ones find in memory. One JSON record (rows, device, versions, command).
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def main(argv=None) -> int:
         config = dataclasses.replace(optimizer_config(method, None, {}), **small[method])
         for stages, problem in (
             ("two", strict),
-            ("one", dataclasses.replace(strict, relaxation=None)),
+            ("two, by phase", dataclasses.replace(strict, staged=None)),
+            ("one", dataclasses.replace(strict, relaxation=None, staged=None)),
         ):
             events.clear()
             t0 = time.perf_counter()

@@ -174,3 +174,32 @@ def test_value_and_grad_equals_energy_and_grad_and_central_differences(fast_ev, 
     # gradients in scaled variables are what the optimizers see
     _, gz = problem.value_and_grad_scaled(problem.to_scaled(jnp.asarray(x)))
     assert rel_err(np.asarray(gz), g / problem.scale) < 1e-10
+
+
+def test_staged_functions_are_each_stage_of_the_strict_problem(fast_ev, points):
+    # Both stages of a two-stage run in one traced function: where `relaxed` the relaxation's
+    # (the energy, 'paper'), else the strict objective; values and gradients against each
+    # stage's own functions (float64; XLA may fuse the two programs differently, hence 1e-12).
+    problem = make_problem("strict", fast_ev, chunk_size=4, grad_chunk_size=4)
+    assert problem.relaxation.staged is None and make_problem("paper", fast_ev).staged is None
+    fun, value_and_grad = problem.staged
+    x = jnp.asarray(points[:4])  # nominal, the corner, Table 5's GA optimum, a draw
+    for relaxed, target in ((True, problem.relaxation), (False, problem)):
+        flag = jnp.bool_(relaxed)
+        f = np.asarray(jax.jit(fun)(x, flag))
+        v, g = (np.asarray(a) for a in jax.jit(value_and_grad)(x, flag))
+        ref_v, ref_g = (np.asarray(a) for a in jax.jit(target.value_and_grad)(x))
+        np.testing.assert_allclose(f, np.asarray(jax.jit(target.fun)(x)), rtol=1e-12)
+        np.testing.assert_allclose(v, ref_v, rtol=1e-12)
+        assert max(rel_err(g[i], ref_g[i]) for i in range(len(g))) < 1e-10
+    assert f[1] > _evaluate(fast_ev, points[1:2]).energy_J[0] + 1.0  # strict: the corner pays
+    # inside a jitted function the stage is a traced input: one program serves both
+    both = jax.jit(lambda x, r: problem.at_stage(r).fun(x))
+    np.testing.assert_allclose(
+        np.asarray(both(x, jnp.bool_(True))),
+        np.asarray(jax.jit(problem.relaxation.fun)(x)),
+        rtol=1e-12,
+    )
+    assert both._cache_size() == 1
+    both(x, jnp.bool_(False))
+    assert both._cache_size() == 1

@@ -207,6 +207,7 @@ class _Structure:
             problem.dtype,
             tuple(sorted(options.items())) if options else (),
             None if relaxed is None else (relaxed.fun, relaxed.value_and_grad, relaxed.dtype),
+            problem.staged,
         )
 
     def __hash__(self) -> int:
@@ -341,6 +342,13 @@ class BoxProblem:
             CMA-ES and the multistart (``relaxed_fraction > 0``) solve it first and start on
             ``fun`` from its solution (a two-stage penalty continuation); the GA ignores it.
             It may not have a relaxation of its own.
+        staged: optional pair ``(fun(x, relaxed), value_and_grad(x, relaxed))`` of a problem
+            with a relaxation: both stages as one traced function, whose values and gradients
+            are the relaxation's where the traced bool ``relaxed`` is true and the problem's
+            otherwise (to rounding: XLA may fuse the one program otherwise than each stage's).
+            With it, the multistart and CMA-ES evaluate both stages of a two-stage run with one
+            copy of the objective in their compiled steps instead of one per stage
+            (:meth:`at_stage`).
         dtype: optional float dtype of the optimizers' state (bounds, points, draws); default
             the JAX default float dtype. Give the objective's dtype so that a float32 problem
             runs the same (bit for bit) whether or not ``jax_enable_x64`` is on.
@@ -358,6 +366,9 @@ class BoxProblem:
     names: tuple[str, ...] = ()
     compiler_options: Mapping[str, Any] | None = None
     relaxation: BoxProblem | None = None
+    staged: tuple[Callable[..., jax.Array], Callable[..., tuple[jax.Array, jax.Array]]] | None = (
+        None
+    )
     dtype: Any = None
 
     def __post_init__(self) -> None:
@@ -412,6 +423,14 @@ class BoxProblem:
             )
             if not same:
                 raise ValueError("relaxation must have the same bounds and scale as the problem")
+        if self.staged is not None:
+            if relaxed is None:
+                raise ValueError("staged needs a relaxation: it evaluates both stages")
+            if not (len(self.staged) == 2 and all(callable(f) for f in self.staged)):
+                raise TypeError(
+                    f"staged must be a pair of callables (fun, value_and_grad), got {self.staged!r}"
+                )
+            object.__setattr__(self, "staged", tuple(self.staged))
         for arr in (lower, upper, scale):
             arr.setflags(write=False)
         object.__setattr__(self, "lower", lower)
@@ -454,6 +473,20 @@ class BoxProblem:
     def to_scaled(self, x: jax.Array) -> jax.Array:
         """Map original points (..., d) to scaled variables."""
         return x * jnp.asarray(self.scale, jnp.result_type(x))
+
+    def at_stage(self, relaxed: jax.Array) -> BoxProblem:
+        """The stage ``relaxed`` (a traced bool) of a problem with :attr:`staged` functions: a
+        problem whose ``fun`` and ``value_and_grad`` are the relaxation's where it is true and
+        this problem's otherwise, in one traced computation (for use inside a jitted step)."""
+        if self.staged is None:
+            raise ValueError("at_stage needs a problem with staged functions")
+        fun, value_and_grad = self.staged
+        new = copy.copy(self)
+        object.__setattr__(new, "fun", lambda x: fun(x, relaxed))
+        object.__setattr__(new, "value_and_grad", lambda x: value_and_grad(x, relaxed))
+        object.__setattr__(new, "relaxation", None)
+        object.__setattr__(new, "staged", None)
+        return new
 
     def eval_scaled(self, z: jax.Array) -> jax.Array:
         """Objective at scaled points (n, d) -> (n,), NaN mapped to +inf."""
@@ -634,6 +667,7 @@ def build(
     ask: Callable[..., tuple[jax.Array, Any]] | None = None,
     tell: Callable[..., Any] | None = None,
     two_stage: bool = False,
+    traced_phase: bool = False,
     split: Callable[[Any, BoxProblem], tuple[Any, dict[str, jax.Array]]] | None = None,
 ) -> Method:
     """Assemble an optimizer's public jitted functions from its private ones.
@@ -653,7 +687,13 @@ def build(
         tell: ``tell(state, z, aux, f, hyper, problem, config[, relaxed]) -> state``, with ``f``
             (pop,) the values of z (NaN already +inf); the state's key advances here.
         two_stage: the state has a ``phase`` (0 on ``problem.relaxation``): ``advance``/``tell``
-            get ``relaxed=`` and run under :func:`by_phase`.
+            get ``relaxed=`` and run under :func:`by_phase`. On a problem with
+            :attr:`BoxProblem.staged` functions both stages share one copy of the objective:
+            an ask/tell step evaluates its candidates with :meth:`BoxProblem.at_stage` before
+            ``tell`` goes under :func:`by_phase`, and an ``advance`` with ``traced_phase``
+            gets ``relaxed`` as a traced bool instead.
+        traced_phase: ``advance`` accepts a traced ``relaxed`` on a problem with staged
+            functions (see ``two_stage``).
         split: ``split(config, problem) -> (static config, hyper)``; default
             :func:`split_config` of ``dynamic`` in the problem's float dtype.
 
@@ -668,10 +708,27 @@ def build(
             return split(config, problem)
         return split_config(config, dynamic, problem.float_dtype)
 
-    def staged(fn: Callable[..., Any], state: Any, hyper: Any, problem: BoxProblem, config: Any):
+    def phased(fn: Callable[..., Any], state: Any, hyper: Any, problem: BoxProblem, config: Any):
         if two_stage:
             return by_phase(fn, state, hyper, problem, config)
         return fn(state, hyper, problem, config)
+
+    def one_step(state: Any, hyper: Any, problem: BoxProblem, config: Any) -> Any:
+        if not two_stage:
+            return advance(state, hyper, problem, config)
+        if problem.relaxation is not None and problem.staged is not None:
+            relaxed = state.phase == 0
+            if traced_phase:
+                return advance(state, hyper, problem, config, relaxed=relaxed)
+            if ask is not None:  # one evaluation serves both stages; the update is per stage
+                z, aux = ask(state, hyper, problem, config)
+                f = problem.at_stage(relaxed).eval_scaled(z)
+
+                def update(s: Any, h: Any, p: BoxProblem, c: Any, relaxed: bool) -> Any:
+                    return tell(s, z, aux, f, h, p, c, relaxed=relaxed)
+
+                return by_phase(update, state, hyper, problem, config)
+        return by_phase(advance, state, hyper, problem, config)
 
     def unless_stopped(state: Any, update: Callable[[Any], Any]) -> Any:
         return jax.lax.cond(state.stop_code != 0, lambda s: s, update, state)
@@ -685,7 +742,7 @@ def build(
 
     @problem_jit
     def fused(state: Any, hyper: Any, problem: BoxProblem, config: Any) -> Any:
-        return unless_stopped(state, lambda s: staged(advance, s, hyper, problem, config))
+        return unless_stopped(state, lambda s: one_step(s, hyper, problem, config))
 
     def step(state: Any, problem: BoxProblem, config: Any = None) -> Any:
         """One jitted step: a generation (ask, one batched evaluation, tell) or a block of
@@ -710,7 +767,7 @@ def build(
 
         def body(carry: tuple[Any, ...]) -> tuple[Any, ...]:
             i, s, _, buf = carry
-            s = unless_stopped(s, lambda s: staged(advance, s, hyper, problem, config))
+            s = unless_stopped(s, lambda s: one_step(s, hyper, problem, config))
             m = metrics(s)
             buf = {k: buf[k].at[i].set(m[k]) for k in buf}
             done = m["stopped"] | (m["n_fev"] + m["n_gev"] >= max_evaluations)
@@ -815,7 +872,7 @@ def build(
         "run_lanes_block": run_lanes_block,
     }
     if ask is not None:
-        functions.update(_ask_tell(ask, tell, hyperparameters, staged, unless_stopped, two_stage))
+        functions.update(_ask_tell(ask, tell, hyperparameters, phased, unless_stopped, two_stage))
     return Method(
         name=name,
         Config=config_type,
@@ -830,7 +887,7 @@ def _ask_tell(
     ask: Callable[..., Any],
     tell: Callable[..., Any],
     hyperparameters: Callable[..., Any],
-    staged: Callable[..., Any],
+    phased: Callable[..., Any],
     unless_stopped: Callable[..., Any],
     two_stage: bool,
 ) -> dict[str, Callable[..., Any]]:
@@ -850,7 +907,7 @@ def _ask_tell(
         def update(s: Any, hyper: Any, problem: BoxProblem, config: Any, **relaxed: bool) -> Any:
             return tell(s, z, aux, f, hyper, problem, config, **relaxed)
 
-        return unless_stopped(state, lambda s: staged(update, s, hyper, problem, config))
+        return unless_stopped(state, lambda s: phased(update, s, hyper, problem, config))
 
     def ask_public(state: Any, problem: BoxProblem, config: Any = None) -> tuple[Any, jax.Array]:
         """The next candidates x (pop, d), ORIGINAL variables, in the problem's float dtype.

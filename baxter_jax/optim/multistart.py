@@ -642,19 +642,23 @@ def _block(
     hyper: dict[str, jax.Array],
     problem: BoxProblem,
     config: Config,
-    relaxed: bool,
+    relaxed: bool | jax.Array,
 ) -> State:
     """``iterations_per_step`` iterations on the problem or (``relaxed``) on its relaxation.
 
     At the end of the relaxation stage (every lane stopped, or its share of the iterations
-    spent) every lane restarts on the problem itself from its end point.
+    spent) every lane restarts on the problem itself from its end point. ``relaxed`` is a
+    Python bool (one stage per program, under :func:`~baxter_jax.optim.base.by_phase`), or a
+    traced bool on a problem with staged functions (both stages in one program, one copy of the
+    objective's iteration).
     """
-    if relaxed:
-        limit = jnp.floor(hyper["relaxed_fraction"] * hyper["max_iterations"]).astype(jnp.int32)
-        target = problem.relaxation
+    relaxed_limit = jnp.floor(hyper["relaxed_fraction"] * hyper["max_iterations"]).astype(jnp.int32)
+    if isinstance(relaxed, bool):
+        limit = relaxed_limit if relaxed else hyper["max_iterations"]
+        target = problem.relaxation if relaxed else problem
     else:
-        limit = hyper["max_iterations"]
-        target = problem
+        limit = jnp.where(relaxed, relaxed_limit, hyper["max_iterations"])
+        target = problem.at_stage(relaxed)
     state = jax.lax.scan(
         lambda s, _: (_iteration(s, hyper, target, config, jnp.maximum(limit, 1)), None),
         state,
@@ -663,7 +667,7 @@ def _block(
     )[0]
     lanes_done = jnp.all(state.lane_stop != RUNNING)
     state = state.replace(steps=state.steps + 1)
-    if not relaxed:
+    if relaxed is False:
         return state.replace(stop_code=lanes_done.astype(jnp.int32))
 
     def restart(s: State) -> State:
@@ -677,7 +681,10 @@ def _block(
             phase=jnp.int32(1),
         )
 
-    return jax.lax.cond(lanes_done, restart, lambda s: s, state)
+    if relaxed is True:
+        return jax.lax.cond(lanes_done, restart, lambda s: s, state)
+    stop = jnp.where(relaxed, state.stop_code, lanes_done.astype(jnp.int32))
+    return jax.lax.cond(relaxed & lanes_done, restart, lambda s: s, state.replace(stop_code=stop))
 
 
 def _metrics(state: State) -> dict[str, jax.Array]:
@@ -771,6 +778,7 @@ _METHOD = build(
     dynamic=DYNAMIC,
     advance=_block,
     two_stage=True,
+    traced_phase=True,
     split=_split,
 )
 name = _METHOD.name

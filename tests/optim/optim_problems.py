@@ -6,6 +6,7 @@ problem's identity, compile once per problem.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -118,3 +119,22 @@ def cut_sphere_relaxed() -> BoxProblem:
     """The penalized problem with the unconstrained sphere as its relaxation."""
     relaxation = BoxProblem(LOWER, UPPER, cut_energy, scale=SCALE)
     return BoxProblem(LOWER, UPPER, cut_penalized, scale=SCALE, relaxation=relaxation)
+
+
+def _cut_staged_fun(x: jax.Array, relaxed: jax.Array) -> jax.Array:
+    """Both stages of ``cut_sphere_relaxed`` in one function: the penalty unless ``relaxed``."""
+    t = _fractions(x)
+    v = jnp.maximum(0.0, (CUT - t[:, 0] - t[:, 1]) / CUT)
+    return cut_energy(x) + jnp.where(relaxed, 0.0, 100.0 * (v + v * v))
+
+
+def _cut_staged_value_and_grad(x: jax.Array, relaxed: jax.Array):
+    f, pullback = jax.vjp(lambda y: _cut_staged_fun(y, relaxed), x)
+    return f, pullback(jnp.ones_like(f))[0]
+
+
+@functools.cache
+def cut_sphere_staged() -> BoxProblem:
+    """``cut_sphere_relaxed`` with its two stages also given as one traced function."""
+    problem = cut_sphere_relaxed()
+    return dataclasses.replace(problem, staged=(_cut_staged_fun, _cut_staged_value_and_grad))

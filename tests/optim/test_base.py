@@ -9,7 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from optim_problems import D, cut_sphere_relaxed, nan_sphere, rastrigin, sphere_in
+from optim_problems import (
+    D,
+    cut_sphere_relaxed,
+    cut_sphere_staged,
+    nan_sphere,
+    rastrigin,
+    sphere_in,
+)
 
 from baxter_jax.optim import BoxProblem, cmaes, ga, load_state, multistart, run, save_state
 from baxter_jax.optim.base import read_checkpoint, reflect_into_box
@@ -189,6 +196,42 @@ def test_resume_across_the_relaxation_restart(name: str, tmp_path: Path) -> None
     assert _leaves_equal(resumed.state, full.state)
     for field in ("step", "best_f", "mean_f", "n_fev", "n_gev"):
         np.testing.assert_array_equal(resumed.history[field], full.history[field])
+
+
+@pytest.mark.parametrize("name", list(RELAXED))
+def test_staged_functions_run_both_stages_as_the_stages_alone(name: str) -> None:
+    # The same two-stage run with both stages as one traced function (one copy of the
+    # objective in the step) and under by_phase's cond (one copy per stage). XLA:CPU fuses the
+    # objective's reduction differently in the two programs, so values can differ in the last
+    # bit (not more: the staged function is each stage's objective plus an exact 0 or the
+    # penalty); the runs must switch at the same step and end at the same point to rounding.
+    mod, cfg, total, _, switch = RELAXED[name]
+    key = jax.random.PRNGKey(5)
+    by_phase = run(mod, key, cut_sphere_relaxed(), cfg, max_steps=total, block_steps=4)
+    staged = run(mod, key, cut_sphere_staged(), cfg, max_steps=total, block_steps=4)
+    relaxed = np.isinf(staged.history["best_f"])  # +inf while on the relaxation
+    assert np.all(relaxed[: switch - 1]) and not relaxed[-1]
+    np.testing.assert_array_equal(relaxed, np.isinf(by_phase.history["best_f"]))
+    for field in ("step", "n_fev", "n_gev"):
+        np.testing.assert_array_equal(staged.history[field], by_phase.history[field])
+    for field in ("best_f", "mean_f"):
+        np.testing.assert_allclose(staged.history[field], by_phase.history[field], rtol=1e-12)
+    np.testing.assert_allclose(staged.result.x, by_phase.result.x, rtol=1e-9)
+
+
+def test_staged_functions_need_a_relaxation_and_two_callables() -> None:
+    problem = cut_sphere_staged()
+    with pytest.raises(ValueError, match="staged needs a relaxation"):
+        dataclasses.replace(problem, relaxation=None)
+    with pytest.raises(TypeError, match="staged must be a pair of callables"):
+        dataclasses.replace(problem, staged=(problem.staged[0],))
+    with pytest.raises(ValueError, match="at_stage needs a problem with staged functions"):
+        cut_sphere_relaxed().at_stage(jnp.bool_(True))
+    x = jnp.asarray(np.stack([problem.lower, problem.upper]))
+    for relaxed, target in ((True, problem.relaxation), (False, problem)):
+        stage = problem.at_stage(jnp.bool_(relaxed))
+        assert stage.relaxation is None and stage.staged is None
+        np.testing.assert_array_equal(stage.fun(x), target.fun(x))
 
 
 @pytest.mark.parametrize("name", list(CASES))
