@@ -178,28 +178,24 @@ def test_value_and_grad_equals_energy_and_grad_and_central_differences(fast_ev, 
 
 def test_staged_functions_are_each_stage_of_the_strict_problem(fast_ev, points):
     # Both stages of a two-stage run in one traced function: where `relaxed` the relaxation's
-    # (the energy, 'paper'), else the strict objective; values and gradients against each
-    # stage's own functions (float64; XLA may fuse the two programs differently, hence 1e-12).
-    problem = make_problem("strict", fast_ev, chunk_size=4, grad_chunk_size=4)
+    # (the energy, 'paper'), else the strict objective. Values against the host-side report
+    # (energy, energy + penalty), gradients against each stage's own value_and_grad (float64;
+    # XLA may fuse the programs differently, hence to rounding). The problem and the 3 points
+    # are those of the value_and_grad test above, so its strict program is compiled once.
+    problem = make_problem("strict", fast_ev, grad_chunk_size=2)
     assert problem.relaxation.staged is None and make_problem("paper", fast_ev).staged is None
-    fun, value_and_grad = problem.staged
-    x = jnp.asarray(points[:4])  # nominal, the corner, Table 5's GA optimum, a draw
+    fun, value_and_grad = (jax.jit(f) for f in problem.staged)
+    report = _evaluate(fast_ev, points)
+    lower, upper = Formulation("strict").bounds()
+    x = jnp.asarray(np.vstack([NOMINAL, CORNER, 0.3 * lower + 0.7 * upper]))
     for relaxed, target in ((True, problem.relaxation), (False, problem)):
         flag = jnp.bool_(relaxed)
-        f = np.asarray(jax.jit(fun)(x, flag))
-        v, g = (np.asarray(a) for a in jax.jit(value_and_grad)(x, flag))
+        ref = report.energy_J + (0.0 if relaxed else np.asarray(penalty(report)))
+        np.testing.assert_allclose(np.asarray(fun(jnp.asarray(points), flag)), ref, rtol=1e-12)
+        v, g = (np.asarray(a) for a in value_and_grad(x, flag))
         ref_v, ref_g = (np.asarray(a) for a in jax.jit(target.value_and_grad)(x))
-        np.testing.assert_allclose(f, np.asarray(jax.jit(target.fun)(x)), rtol=1e-12)
         np.testing.assert_allclose(v, ref_v, rtol=1e-12)
         assert max(rel_err(g[i], ref_g[i]) for i in range(len(g))) < 1e-10
-    assert f[1] > _evaluate(fast_ev, points[1:2]).energy_J[0] + 1.0  # strict: the corner pays
-    # inside a jitted function the stage is a traced input: one program serves both
-    both = jax.jit(lambda x, r: problem.at_stage(r).fun(x))
-    np.testing.assert_allclose(
-        np.asarray(both(x, jnp.bool_(True))),
-        np.asarray(jax.jit(problem.relaxation.fun)(x)),
-        rtol=1e-12,
-    )
-    assert both._cache_size() == 1
-    both(x, jnp.bool_(False))
-    assert both._cache_size() == 1
+        assert (v[1] > report.energy_J[1] + 1.0) is not relaxed  # the corner pays when strict
+    # the stage is a traced input: one compiled program serves both
+    assert fun._cache_size() == value_and_grad._cache_size() == 1
