@@ -716,7 +716,7 @@ def build(
     def one_step(state: Any, hyper: Any, problem: BoxProblem, config: Any) -> Any:
         if not two_stage:
             return advance(state, hyper, problem, config)
-        if problem.relaxation is not None and problem.staged is not None:
+        if problem.staged is not None:  # staged functions come with a relaxation
             relaxed = state.phase == 0
             if traced_phase:
                 return advance(state, hyper, problem, config, relaxed=relaxed)
