@@ -144,6 +144,41 @@ def test_arm_params_round_trip_and_plausibility():
     assert np.isclose(float(identify.distance(damped)), np.sqrt(7) * 1.5)
 
 
+def test_valid_means_mujoco_builds_the_model_and_only_valid_fits_are_re_run():
+    """A fit with 8 starts of 60 iterations drove a link's mass scale to 5e-171 (softplus far
+    below 0): positive, but MuJoCo refuses it. Validity is what MuJoCo accepts, and the headline
+    models pass such a fit over for the closest valid one."""
+    base = ModelParams.default()
+
+    def scaled(k):
+        return ModelParams(base.mass_scale.at[0].set(k), *list(vars(base).values())[1:])
+
+    for k, builds in ((4.6e-171, False), (1e-16, False), (1e-9, True), (1.0, True)):
+        valid = identify.plausibility(scaled(k))["valid"]
+        try:
+            mj_model(parametric.arm_params(scaled(k)))
+            built = True
+        except ValueError as err:
+            assert "mjMINVAL" in str(err)
+            built = False
+        assert valid == built == builds, k
+
+    def record(family, model, residual):
+        check = identify.plausibility(model)
+        return {
+            "family": family,
+            "parameters": model.to_dict(),
+            "residuals": {"nominal": residual},
+            "plausibility": check,
+            "plausible": False,
+        }
+
+    far = ModelParams(*list(vars(base).values())[:3], base.damping_N_m_s_rad + 3.0, 0.0)
+    recs = [record("all", scaled(4.6e-171), 1e-3), record("damping", far, 1e-2)]
+    assert list(identify.headline_models(recs)) == ["ours", "damping"]
+    assert list(identify.headline_models(recs[:1])) == ["ours"]
+
+
 def test_synthetic_identification_recovers_known_parameters(torque):
     """Energies computed with known parameters, recovered from them (two unknowns, three energies:
     GA and GS move together under every parameter, so the third direction is ill-conditioned)."""

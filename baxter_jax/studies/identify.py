@@ -30,6 +30,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from jax import Array
 
@@ -307,12 +308,19 @@ def distance(model: ModelParams) -> Array:
 def plausibility(model: ModelParams, arm: ArmParams | None = None) -> dict[str, Any]:
     """Physical validity and plausibility of a (concrete) ModelParams.
 
-    ``valid``: positive masses, the inertia triangle inequalities, each COM inside its link's
-    extent (:func:`~baxter_jax.physics.parametric.com_extent_boxes`), armature, damping and
-    spring >= 0. ``within_ranges``: every parameter inside :data:`RANGES`. Both listed per check.
+    ``valid``: masses and principal inertias above MuJoCo's ``mjMINVAL`` (1e-15; a softplus
+    parameter far below 0 gives a positive mass that no simulator accepts), the inertia triangle
+    inequalities, each COM inside its link's extent
+    (:func:`~baxter_jax.physics.parametric.com_extent_boxes`), armature, damping and spring >= 0.
+    So a valid model is one MuJoCo builds (:func:`~baxter_jax.physics.parametric.arm_params`).
+    ``within_ranges``: every parameter inside :data:`RANGES`. Both listed per check.
     """
     arm = arm or ArmParams()
     s = np.asarray(model.mass_scale)
+    smallest = min(
+        float(np.min(np.asarray(arm.mass) * s)),
+        float(np.min(np.asarray(arm.inertia_diag) * s[:, None])),
+    )
     com = np.asarray(arm.com) + np.asarray(model.com_offset_m)
     box_lo, box_hi = parametric.com_extent_boxes(arm)
     arm_ = np.asarray(model.armature_kg_m2)
@@ -321,7 +329,7 @@ def plausibility(model: ModelParams, arm: ArmParams | None = None) -> dict[str, 
     moment = k * _SPRING_LEVER_M2
     eps = 1e-12
     checks = {
-        "masses_positive": bool(np.all(s > 0)),
+        "masses_positive": smallest > mujoco.mjMINVAL,
         "inertia_triangle": bool(np.all(parametric.inertia_triangle_margin(model, arm) >= 0)),
         "com_inside_link": bool(np.all((com >= box_lo - 1e-9) & (com <= box_hi + 1e-9))),
         "nonnegative": bool(np.all(arm_ >= -eps) and np.all(damp >= -eps) and k >= -eps),
@@ -871,17 +879,19 @@ def headline_in_model(
 
 
 def headline_models(identified: Sequence[Identified | dict[str, Any]]) -> dict[str, ModelParams]:
-    """The models whose headline results the report shows: ours, the closest fit (smallest sum of
-    |energy residuals|; the closest plausible family if one is plausible) and the closest fit
-    inside the plausible ranges (when it is another family)."""
+    """The models whose headline results the report shows: ours, the closest valid fit (smallest
+    sum of |energy residuals|; the closest plausible family if one is plausible) and the closest
+    fit inside the plausible ranges (when it is another family). A fit that is not
+    :func:`plausibility`-valid (a vanishing mass, say) cannot be simulated and is passed over."""
     recs = [r.to_dict() if isinstance(r, Identified) else r for r in identified]
     err = lambda r: sum(abs(v) for v in r["residuals"].values())
     out = {"ours": ModelParams.default()}
-    if not recs:
+    valid = [r for r in recs if r["plausibility"]["valid"]]  # the models MuJoCo can build
+    if not valid:
         return out
-    best = min([r for r in recs if r["plausible"]] or recs, key=err)
+    best = min([r for r in valid if r["plausible"]] or valid, key=err)
     out[best["family"]] = ModelParams.from_dict(best["parameters"])
-    ranged = [r for r in recs if r["plausibility"]["valid"] and r["plausibility"]["within_ranges"]]
+    ranged = [r for r in valid if r["plausibility"]["within_ranges"]]
     if ranged:
         closest_in = min(ranged, key=err)
         out[closest_in["family"]] = ModelParams.from_dict(closest_in["parameters"])
