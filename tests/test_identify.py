@@ -145,7 +145,7 @@ def test_arm_params_round_trip_and_plausibility():
 
 
 def test_valid_means_mujoco_builds_the_model_and_only_valid_fits_are_re_run():
-    """A fit with 8 starts of 60 iterations drove a link's mass scale to 5e-171 (softplus far
+    """A fit with 8 starts of 60 iterations drove a link's mass scale to 5e-171 (exp of a z far
     below 0): positive, but MuJoCo refuses it. Validity is what MuJoCo accepts, and the headline
     models pass such a fit over for the closest valid one."""
     base = ModelParams.default()

@@ -308,8 +308,8 @@ def distance(model: ModelParams) -> Array:
 def plausibility(model: ModelParams, arm: ArmParams | None = None) -> dict[str, Any]:
     """Physical validity and plausibility of a (concrete) ModelParams.
 
-    ``valid``: masses and principal inertias above MuJoCo's ``mjMINVAL`` (1e-15; a softplus
-    parameter far below 0 gives a positive mass that no simulator accepts), the inertia triangle
+    ``valid``: masses and principal inertias above MuJoCo's ``mjMINVAL`` (1e-15; exp(z) of a z
+    far below 0 gives a positive mass that no simulator accepts), the inertia triangle
     inequalities, each COM inside its link's extent
     (:func:`~baxter_jax.physics.parametric.com_extent_boxes`), armature, damping and spring >= 0.
     So a valid model is one MuJoCo builds (:func:`~baxter_jax.physics.parametric.arm_params`).
