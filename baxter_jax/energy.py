@@ -22,6 +22,7 @@ import numpy as np
 from jax import Array
 
 from baxter_jax import params
+from baxter_jax.choices import ENERGY_MEASURES
 from baxter_jax.params import ArmParams
 from baxter_jax.physics import pallas_kernel, rnea, timeloop, trajectory
 from baxter_jax.physics.dynamics import BACKENDS, TorqueFn, torque_fn
@@ -29,7 +30,6 @@ from baxter_jax.physics.model import mj_model
 from baxter_jax.util import sharding
 
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
-ENERGY_MEASURES = ("abs", "positive")
 PRECISIONS = ("highest", "high", "default")
 GRAD_MODES = ("reverse", "forward")
 

@@ -34,6 +34,7 @@ import numpy as np
 from jax import Array
 
 from baxter_jax import params
+from baxter_jax.choices import PRESETS
 from baxter_jax.energy import (
     Evaluator,
     constraint_violations,
@@ -55,7 +56,6 @@ __all__ = [
     "split",
 ]
 
-PRESETS = ("paper", "paper-t5", "strict")
 PENALTY_WEIGHT_J = params.PENALTY_WEIGHT_J
 VARIABLE_NAMES = tuple(f"B_{j}" for j in params.JOINT_NAMES) + tuple(
     f"C_{j}" for j in params.JOINT_NAMES

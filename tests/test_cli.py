@@ -15,6 +15,48 @@ def _run(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+# Every command's --help and an argument error, parsed in one process; then the heavy modules
+# it imported: a parser built from light modules only (baxter_jax.choices, params, util.io).
+_PARSE_EVERY_COMMAND = """
+import argparse, contextlib, io, json, sys
+from baxter_jax.cli.app import build_parser
+
+parser = build_parser()
+(commands,) = (a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+codes = {}
+for argv in (["--help"], *([name, "--help"] for name in commands), ["evaluate", "--tf", "-3"]):
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        try:
+            parser.parse_args(argv)
+        except SystemExit as err:
+            codes[" ".join(argv)] = err.code
+print(json.dumps({"codes": codes, "heavy": [m for m in ("jax", "mujoco") if m in sys.modules]}))
+"""
+
+
+def test_parsing_imports_neither_jax_nor_mujoco():
+    out = subprocess.run(
+        [sys.executable, "-c", _PARSE_EVERY_COMMAND], check=True, capture_output=True, text=True
+    )
+    record = json.loads(out.stdout)
+    assert record["heavy"] == []
+    codes = record["codes"]
+    assert codes.pop("evaluate --tf -3") == 2  # the usage error's exit status
+    assert "identify --help" in codes and set(codes.values()) == {0}
+    top = _run("--help")
+    assert top.returncode == 0 and "evaluate" in top.stdout
+
+
+def test_the_parsers_names_are_the_registries():
+    """choices.py names the optimizers that studies/optimization.py runs (the CLI reads it)."""
+    from baxter_jax import choices
+    from baxter_jax.optim import cmaes, ga, multistart
+    from baxter_jax.studies import optimization
+
+    assert tuple(optimization.METHODS) == choices.OPTIMIZERS
+    assert tuple(m.name for m in (ga, cmaes, multistart)) == choices.OPTIMIZERS
+
+
 def test_evaluate_json_is_one_object_with_every_field():
     out = _run("evaluate", "--json", "--device", "cpu", "--coeffs", "nominal")
     assert out.returncode == 0, out.stderr

@@ -187,12 +187,12 @@ def test_the_studys_settings_fit_an_h100(monkeypatch, backend, gradient, measure
 
 
 def test_sigint_during_optimize_prints_the_resume_command(capsys, tmp_path, monkeypatch):
-    import baxter_jax.cli.optimize as cli_optimize
+    from baxter_jax.studies import optimization  # the command imports optimize when it runs
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli_optimize, "optimize", interrupted)
+    monkeypatch.setattr(optimization, "optimize", interrupted)
     out = tmp_path / "o"
     code, _, err = _cli(capsys, "optimize", "--method", "ga", "--out", str(out))
     assert code == 130 and f"baxter-jax optimize --resume {out}" in err
@@ -578,12 +578,12 @@ def test_infinite_options_are_refused():
 
 
 def test_penalty_weight_on_paper_is_noted(capsys, tmp_path, monkeypatch):
-    import baxter_jax.cli.optimize as cli_optimize
+    from baxter_jax.studies import optimization  # the command imports optimize when it runs
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli_optimize, "optimize", interrupted)
+    monkeypatch.setattr(optimization, "optimize", interrupted)
     code, _, err = _cli(capsys, "optimize", "--method", "ga", "--penalty-weight", "50")
     assert code == 130
     assert "note: --penalty-weight applies to the strict preset only; ignored on 'paper'" in err

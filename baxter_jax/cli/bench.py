@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from baxter_jax.choices import BACKENDS
 from baxter_jax.cli.common import add_device_options, int_at_least
-from baxter_jax.physics.dynamics import BACKENDS
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

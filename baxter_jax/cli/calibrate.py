@@ -6,8 +6,8 @@ import argparse
 from typing import Any
 
 from baxter_jax import params
+from baxter_jax.choices import BACKENDS
 from baxter_jax.cli.common import add_device_options
-from baxter_jax.physics.dynamics import BACKENDS
 from baxter_jax.util.io import dumps_strict
 
 

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 from baxter_jax import params
+from baxter_jax.choices import BACKENDS, ENERGY_MEASURES
 
 EXIT_USAGE = 2
 
@@ -94,10 +95,6 @@ def add_device_options(parser: argparse.ArgumentParser) -> None:
 
 def add_model_options(parser: argparse.ArgumentParser) -> None:
     """The model and task options: backend, t_f, samples, spring, energy measure."""
-    # here, not at the top: importing the CLI (as a spawned worker process does, for its main
-    # module) must not import JAX
-    from baxter_jax.physics.dynamics import BACKENDS
-
     parser.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -133,7 +130,7 @@ def add_model_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--energy-measure",
-        choices=("abs", "positive"),
+        choices=ENERGY_MEASURES,
         default="abs",
         help="abs: sum of |tau qd| (the study's); positive: positive work only",
     )

@@ -12,17 +12,14 @@ from baxter_jax.cli.common import add_device_options, int_at_least
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register the command."""
-    from baxter_jax.studies.identify import FAMILIES
-
     p = subparsers.add_parser(
         "identify",
         help="identify armature, damping, masses, COMs, spring from the study's three energies",
     )
     add_device_options(p)
+    # the families are named in studies/identify.py, which imports JAX: run() resolves the default
     p.add_argument(
-        "--families",
-        default=",".join(FAMILIES),
-        help=f"comma-separated families (default all: {','.join(FAMILIES)})",
+        "--families", help="comma-separated families (default all; see docs/identification.md)"
     )
     p.add_argument("--out", required=True, metavar="DIR", help="a new results folder")
     p.add_argument("--samples", type=int_at_least(2), default=params.N_SAMPLES, metavar="N")
@@ -53,7 +50,10 @@ def run(args: argparse.Namespace) -> int:
 
     from baxter_jax.studies.identify import FAMILIES, run_identification
 
-    families = [f.strip() for f in args.families.split(",") if f.strip()]
+    if args.families is None:
+        families = list(FAMILIES)
+    else:
+        families = [f.strip() for f in args.families.split(",") if f.strip()]
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         raise ValueError(f"--families: unknown {unknown}; expected some of {tuple(FAMILIES)}")

@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Any
 
 from baxter_jax.cli.common import add_device_options
-from baxter_jax.studies.learn import LearnConfig, load_config, run_learn
 from baxter_jax.util.io import claim_results_dir
 
 
@@ -37,7 +36,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return parser
 
 
-def _config(args: argparse.Namespace) -> LearnConfig:
+def _config(args: argparse.Namespace):
+    """The LearnConfig of CONFIG.toml, or the one stored in the --resume folder."""
+    from baxter_jax.studies.learn import LearnConfig, load_config
+
     if args.resume is None:
         if args.config is None:
             raise ValueError("learn needs CONFIG.toml (or --resume DIR)")
@@ -53,6 +55,8 @@ def _config(args: argparse.Namespace) -> LearnConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Run `baxter-jax learn`; exit status 0."""
+    from baxter_jax.studies.learn import run_learn
+
     if args.resume is not None and args.out is not None:
         raise ValueError("give --out or --resume, not both")
     config = _config(args)

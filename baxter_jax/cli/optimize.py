@@ -6,6 +6,14 @@ import argparse
 import sys
 from typing import Any
 
+from baxter_jax.choices import (
+    CONTROLLERS,
+    DEFAULT_BLOCK_STEPS,
+    DEFAULT_CHECKPOINT_SECONDS,
+    DEFAULT_CONTROLLER,
+    OPTIMIZERS,
+    PRESETS,
+)
 from baxter_jax.cli.common import (
     add_device_options,
     add_model_options,
@@ -13,15 +21,6 @@ from baxter_jax.cli.common import (
     key_value,
     model_option_defaults,
 )
-from baxter_jax.physics.control import CONTROLLERS, DEFAULT_CONTROLLER
-from baxter_jax.problem import PRESETS
-from baxter_jax.studies.optimization import (
-    DEFAULT_BLOCK_STEPS,
-    DEFAULT_CHECKPOINT_SECONDS,
-    METHODS,
-    optimize,
-)
-from baxter_jax.util.info import run_info
 from baxter_jax.util.io import (
     dumps_strict,
     optional_new_results_dir,
@@ -41,7 +40,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_device_options(parser)
     add_model_options(parser)
     parser.add_argument(
-        "--method", choices=tuple(METHODS), help="the optimizer (required unless --resume)"
+        "--method", choices=OPTIMIZERS, help="the optimizer (required unless --resume)"
     )
     parser.add_argument(
         "--preset", choices=PRESETS, help="the formulation (default paper, or the resumed run's)"
@@ -170,6 +169,9 @@ def _resumed_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """`baxter-jax optimize`: run, write the folder, print a summary or one JSON object."""
+    from baxter_jax.studies.optimization import optimize
+    from baxter_jax.util.info import run_info
+
     if args.resume is not None:
         _resumed_settings(args)
     for name, value in model_option_defaults().items():
@@ -256,6 +258,7 @@ def _run_tracked(args: argparse.Namespace, method: str, preset: str, seed: int) 
     """`optimize --objective tracked`: the measured closed-loop energy, through ask/tell."""
     from baxter_jax.energy import Task
     from baxter_jax.studies.simulation import optimize_tracked
+    from baxter_jax.util.info import run_info
 
     if args.resume is not None:
         raise ValueError("--objective tracked runs are not checkpointed: --resume does not apply")

@@ -10,8 +10,6 @@ from pathlib import Path
 from typing import Any
 
 from baxter_jax.cli.common import add_device_options
-from baxter_jax.pipeline.experiment import Experiment, load
-from baxter_jax.pipeline.runner import run_experiment
 
 
 def _setup_cache() -> None:
@@ -63,6 +61,9 @@ def add_parser(subparsers: Any) -> None:
 
 def _run_command(args: argparse.Namespace) -> int:
     import jax
+
+    from baxter_jax.pipeline.experiment import Experiment, load
+    from baxter_jax.pipeline.runner import run_experiment
 
     jax.config.update("jax_enable_x64", True)
     _setup_cache()

@@ -5,19 +5,14 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from baxter_jax.cli.common import add_device_options, options_record
-from baxter_jax.physics.dynamics import BACKENDS
-from baxter_jax.problem import PRESETS
-from baxter_jax.studies.common import evaluator_for
-from baxter_jax.studies.sensitivity import (
-    FUNCTIONS,
-    METHODS,
-    SAMPLINGS,
-    format_summary,
-    run_sensitivity,
-    write_outputs,
+from baxter_jax.choices import (
+    BACKENDS,
+    PRESETS,
+    SENSITIVITY_FUNCTIONS,
+    SENSITIVITY_METHODS,
+    SENSITIVITY_SAMPLINGS,
 )
-from baxter_jax.util.info import run_info
+from baxter_jax.cli.common import add_device_options, options_record
 from baxter_jax.util.io import dumps_strict, optional_new_results_dir
 
 
@@ -46,7 +41,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         ),
     )
     add_device_options(p)
-    p.add_argument("--method", choices=METHODS, required=True, help="gradient (DGSM) or sobol")
+    p.add_argument(
+        "--method", choices=SENSITIVITY_METHODS, required=True, help="gradient (DGSM) or sobol"
+    )
     p.add_argument(
         "--samples",
         type=_sample_count,
@@ -61,11 +58,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="the box of the variables (default paper; energy only)",
     )
     p.add_argument(
-        "--function", choices=FUNCTIONS, default="energy", help="energy (default) or ishigami"
+        "--function",
+        choices=SENSITIVITY_FUNCTIONS,
+        default="energy",
+        help="energy (default) or ishigami",
     )
     p.add_argument(
         "--sampling",
-        choices=SAMPLINGS,
+        choices=SENSITIVITY_SAMPLINGS,
         default="sobol",
         help="points of --method gradient: scrambled Sobol' (default) or uniform (the study's)",
     )
@@ -98,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from baxter_jax.studies.common import evaluator_for
+    from baxter_jax.studies.sensitivity import format_summary, run_sensitivity, write_outputs
+    from baxter_jax.util.info import run_info
+
     evaluator = None
     if args.function == "energy":
         args.preset = args.preset or "paper"  # the default box, recorded in config.json

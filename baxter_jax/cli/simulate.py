@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from baxter_jax import params
+from baxter_jax.choices import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.cli.common import add_device_options, positive_float, seven_floats
-from baxter_jax.physics import control
 from baxter_jax.util.io import mark_non_finite, optional_new_results_dir, write_json_atomic
 
 
@@ -41,8 +41,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--C", type=seven_floats, metavar="c1,...,c7", help="explicit C (with --B)")
     parser.add_argument(
         "--controller",
-        choices=control.CONTROLLERS,
-        default=control.DEFAULT_CONTROLLER,
+        choices=CONTROLLERS,
+        default=DEFAULT_CONTROLLER,
         help="pd, pd-gravity (default: PD + holding torque, as Baxter does) or pd-feedforward",
     )
     parser.add_argument(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from baxter_jax.choices import PRESETS
 from baxter_jax.cli.common import (
     add_device_options,
     add_model_options,
@@ -13,18 +14,14 @@ from baxter_jax.cli.common import (
     key_value,
     options_record,
 )
-from baxter_jax.problem import PRESETS
-from baxter_jax.studies.common import check_time_grid
+
+# the parser's defaults; studies/stepsize.py imports JAX only inside its functions
 from baxter_jax.studies.stepsize import (
     DEFAULT_MAX_ITERATIONS,
     DEFAULT_N_STARTS,
     DEFAULT_STEPS,
-    format_table,
     parse_steps,
-    stepsize_study,
-    write_outputs,
 )
-from baxter_jax.util.info import run_info
 from baxter_jax.util.io import dumps_strict, optional_new_results_dir
 
 
@@ -95,6 +92,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from baxter_jax.studies.common import check_time_grid
+    from baxter_jax.studies.stepsize import format_table, stepsize_study, write_outputs
+    from baxter_jax.util.info import run_info
+
     evaluator = evaluator_from_args(args, dtype="float64", gradient=True)
     check_time_grid(evaluator)
     rec = stepsize_study(

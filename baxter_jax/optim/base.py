@@ -60,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from baxter_jax.choices import DEFAULT_BLOCK_STEPS  # the studies' block_steps (run()'s is 1)
 from baxter_jax.util.io import TMP_SUFFIX, dumps_strict, read_json, write_bytes_atomic
 
 __all__ = [
@@ -580,12 +581,6 @@ class Optimizer(Protocol):
 
 
 _INT32_MAX = 2**31 - 1
-# The studies' steps per dispatch (run's block_steps): one compiled while_loop runs up to this
-# many generations (or multistart blocks) and sends their metrics back at once; a block also
-# ends at every checkpoint. On a GPU a generation of the study is far shorter than a dispatch and
-# its device-to-host sync; on the CPU a block costs nothing extra. run() itself defaults to 1,
-# so that a callback sees every step's state.
-DEFAULT_BLOCK_STEPS = 50
 
 
 def _host_records(buffers: Mapping[str, np.ndarray], n: int) -> list[dict[str, Any]]:

@@ -29,11 +29,10 @@ import numpy as np
 import scipy.signal
 
 from baxter_jax import params
+from baxter_jax.choices import CONTROLLERS, DEFAULT_CONTROLLER
 from baxter_jax.params import ArmParams
 from baxter_jax.physics import model, scene
 
-CONTROLLERS = ("pd", "pd-gravity", "pd-feedforward")
-DEFAULT_CONTROLLER = "pd-gravity"
 # Zero-phase 4th-order Butterworth low-pass on the executed joint velocities before differentiating
 # twice for the jerk: it removes the step-to-step noise of the Euler integration but keeps the lightly
 # damped PD loops' ringing (1-20 Hz, docs/simulation.md), which is real motion.

@@ -25,14 +25,12 @@ from jax import Array
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
+from baxter_jax.choices import BACKENDS
 from baxter_jax.params import ArmParams
 from baxter_jax.physics import rnea
 from baxter_jax.physics.model import mj_model
 
 TorqueFn = Callable[[Array, Array, Array], Array]
-# 'rnea-pallas' is the rnea model evaluated by the fused kernel (physics/pallas_kernel.py): its
-# torques are rnea's, its energy report is one Pallas kernel per block of candidates.
-BACKENDS = ("mjx", "rnea", "lagrange", "rnea-pallas")
 
 
 def _cast_floats(tree, dtype):

@@ -58,6 +58,7 @@ import jax
 import numpy as np
 
 from baxter_jax import params
+from baxter_jax.choices import DEFAULT_BLOCK_STEPS, DEFAULT_CHECKPOINT_SECONDS
 from baxter_jax.energy import Evaluator, validate_coefficients
 from baxter_jax.optim import base, cmaes, ga, multistart
 from baxter_jax.problem import PRESETS, VARIABLE_NAMES, Formulation, check_box, make_problem
@@ -112,12 +113,6 @@ DEFAULT_OPTIONS: dict[str, dict[str, Any]] = {
     },
 }
 CHECKPOINT = "checkpoint"
-# Steps per dispatch of every run (see base.DEFAULT_BLOCK_STEPS); --block-steps changes it.
-DEFAULT_BLOCK_STEPS = base.DEFAULT_BLOCK_STEPS
-# A kill loses at most this much work (and one block). By time, not steps: a GPU runs a step in
-# a millisecond or two and a save costs about 20 ms (the state read back, four files synced),
-# so the old save every 10 steps took half of a CMA-ES run's 1.6 s on an H200.
-DEFAULT_CHECKPOINT_SECONDS = 10.0
 HISTORY_COLUMNS = (
     "step",
     "best_energy_J",

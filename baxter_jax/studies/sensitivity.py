@@ -32,6 +32,11 @@ import numpy as np
 from scipy.stats import norm
 
 from baxter_jax import params
+from baxter_jax.choices import (
+    SENSITIVITY_FUNCTIONS,
+    SENSITIVITY_METHODS,
+    SENSITIVITY_SAMPLINGS,
+)
 from baxter_jax.energy import Evaluator
 from baxter_jax.problem import PRESETS, SCALE, VARIABLE_NAMES, Formulation
 from baxter_jax.sensitivity import (
@@ -54,9 +59,9 @@ from baxter_jax.studies.common import evaluator_for
 from baxter_jax.util.io import write_json_atomic, write_text_atomic
 from baxter_jax.util.progress import ProgressBar
 
-METHODS: tuple[str, ...] = ("gradient", "sobol")
-FUNCTIONS: tuple[str, ...] = ("energy", "ishigami")
-SAMPLINGS: tuple[str, ...] = ("sobol", "uniform")
+METHODS = SENSITIVITY_METHODS
+FUNCTIONS = SENSITIVITY_FUNCTIONS
+SAMPLINGS = SENSITIVITY_SAMPLINGS
 ISHIGAMI_NAMES: tuple[str, ...] = ("x1", "x2", "x3")
 
 
