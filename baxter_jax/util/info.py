@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import functools
+import os
 import pathlib
 import platform
 import subprocess
@@ -39,7 +40,12 @@ def device() -> dict[str, object]:
 @functools.cache
 def source_revision() -> str:
     """The git commit of the baxter_jax source in use (``+dirty`` with uncommitted changes to
-    tracked files), or 'unknown' outside a git checkout (an installed wheel, a copied tree)."""
+    tracked files), or 'unknown' outside a git checkout (an installed wheel, a copied tree, also
+    one copied into an untracked folder of another checkout, whose commit is not this code's).
+    ``BAXTER_JAX_SOURCE_REVISION`` names it where git cannot (a run from a `git archive`)."""
+    named = os.environ.get("BAXTER_JAX_SOURCE_REVISION", "").strip()
+    if named:
+        return named
     here = pathlib.Path(__file__).resolve().parent
 
     def git(*args: str) -> str:
@@ -49,6 +55,7 @@ def source_revision() -> str:
         return out.stdout.strip()
 
     try:
+        git("ls-files", "--error-unmatch", pathlib.Path(__file__).name)  # the checkout's own file
         commit = git("rev-parse", "HEAD")
         dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
     except (OSError, subprocess.SubprocessError):
