@@ -1,6 +1,6 @@
 """Latency of the study: per-stage wall time and XLA compilations, and the GA's dispatch cost.
 
-    python benchmarks/latency.py reproduce [--quick] [--cache DIR] [--after STAGE:OTHER] [--out FILE.json]
+    python benchmarks/latency.py reproduce [--config FILE.toml] [--quick] [--cache DIR] [--after STAGE:OTHER] [--out FILE.json]
     python benchmarks/latency.py ga [--preset strict] [--block-steps 1,50] [--out FILE.json]
 
 ``reproduce`` runs ``baxter-jax reproduce`` in this process (a fresh folder; the persistent
@@ -9,7 +9,8 @@ compilation; pass the same ``--cache`` again for a warm run) and records per sta
 XLA compilations and compile time, persistent-cache hits and tracing time
 (:mod:`baxter_jax.util.compilation`, as ``results.json`` has them: independent stages run side
 by side in processes of their own, ``BAXTER_JAX_WORKERS`` at a time), the run's wall time and
-the process's from its start.
+the process's from its start. ``--config FILE.toml`` runs ``baxter-jax run FILE.toml`` instead
+(e.g. ``experiments/identify.toml``: one stage's latency, cold and warm, apart from the others).
 
 ``ga`` times the GA with the study's settings (population 200, 140 generations, 28 200
 evaluations) on one preset: as a process (``baxter-jax optimize``, compilation included) and in
@@ -63,7 +64,8 @@ def reproduce(args: argparse.Namespace) -> None:
         schedule.DEPENDS[stage] = (*schedule.DEPENDS[stage], other)
 
     out = Path(tempfile.mkdtemp(prefix="baxter-jax-latency-")) / "run"
-    command = ["reproduce", "--out", str(out), *(["--quick"] if args.quick else [])]
+    what = ["run", args.config] if args.config else ["reproduce"]
+    command = [*what, "--out", str(out), *(["--quick"] if args.quick else [])]
     t0 = time.perf_counter()
     code = main(command)
     wall = time.perf_counter() - t0
@@ -183,6 +185,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="what", required=True)
     rep = sub.add_parser("reproduce")
+    rep.add_argument(
+        "--config", metavar="FILE.toml", help="an experiment config (default: reproduce)"
+    )
     rep.add_argument("--quick", action="store_true")
     rep.add_argument("--cache", help="persistent compilation cache (default: a new empty one)")
     rep.add_argument("--out")
