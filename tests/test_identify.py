@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import rel_err
 
-from baxter_jax import COEFFICIENT_SETS, Evaluator, Task, energy_report, mj_model
+from baxter_jax import COEFFICIENT_SETS, Evaluator, Task, energy_report, mj_model, params
 from baxter_jax.cli.app import build_parser
 from baxter_jax.physics import parametric
 from baxter_jax.physics.parametric import ModelParams
@@ -49,6 +49,24 @@ def test_default_params_give_todays_energies(torque):
     ev = Evaluator(TASK, dtype="float64")
     ref = jax.jit(ev.energy)(B, C)
     assert rel_err(e, ref) <= 1e-12
+
+
+def test_study_results_match_the_evaluator_of_the_same_arm(rng, torque):
+    """The report's energies, dE/dB at the nominal and projected gradient at Table 5 GS against
+    the constant-folded Evaluator of the same model (``arm_params``; its own reverse mode), at a
+    random model."""
+    B, C = identify._coefficients(jnp.float64)
+    model = _random_model(rng)
+    out = jax.jit(lambda m: identify.study_results(m, torque, N_T))(model)
+    ev = Evaluator(TASK, parametric.arm_params(model), dtype="float64")
+    e, dE_dB, dE_dC = ev.energy_and_grad(np.asarray(B), np.asarray(C))
+    assert rel_err(out["energy_J"], e) <= 1e-11
+    assert rel_err(out["dE_dB_nominal"], dE_dB[0]) <= 1e-10
+    at_lo, at_hi = identify._active_bounds()
+    g = np.r_[dE_dB[2] / params.B_SCALE, dE_dC[2] / params.C_SCALE]
+    pg = np.where(at_lo, np.minimum(g, 0.0), np.where(at_hi, np.maximum(g, 0.0), g))
+    assert np.all((np.asarray(out["projected_gradient"]) == 0.0) == (pg == 0.0))
+    assert rel_err(out["projected_gradient"], pg) <= 1e-10
 
 
 def test_torques_match_c_mujoco_with_the_same_parameters(rng, torque):
